@@ -1,0 +1,214 @@
+"""The batched-env layer: N parallel ManiSkill envs as one TorchRL `EnvBase` with `batch_size=[N]`.
+
+`make_env` picks the backend: `gpu` holds one `physx_cuda` env with N sub-envs, `cpu` runs N worker
+processes with one `physx_cpu` env each. Both produce the same TensorDict keys (see `sim.py`):
+
+  observation, rgb/<cam>, instruction (NonTensor str), episode_seed, info/<key>, privileged/<key>,
+  reward [N,1], done/terminated/truncated [N,1]
+
+Partial resets follow TorchRL: a `"_reset"` mask in the tensordict given to `reset()`. Episode seeds
+are explicit: a `"reset_seed"` entry (int64 [N]) in that tensordict sets them; otherwise they are
+drawn from the env's seeded generator. `reset_seed` is an input only and never appears in outputs,
+so a collector that carries observations into the next reset cannot replay an old seed by accident.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from hifvla_ms.envs.sim import ManiSkillSim, Readout, SimConfig
+from hifvla_ms.envs.workers import CpuWorkerPool
+
+BACKENDS = ("auto", "cpu", "gpu")
+_STEP_ONLY = (("reward",), ("terminated",), ("truncated",))
+
+
+class BackendUnavailableError(RuntimeError):
+    """The requested simulation backend cannot run on this machine."""
+
+
+class NonFiniteActionError(ValueError):
+    """An action with NaN or inf was about to reach the simulator."""
+
+
+def _leaf_spec(value: torch.Tensor, device: torch.device):
+    shape, dtype = value.shape, value.dtype
+    if dtype == torch.bool:
+        return Categorical(2, shape=shape, dtype=torch.bool, device=device)
+    if dtype == torch.uint8:
+        return Bounded(0, 255, shape=shape, dtype=torch.uint8, device=device)
+    return Unbounded(shape=shape, dtype=dtype, device=device)
+
+
+class ManiSkillEnv(EnvBase):
+    """TorchRL view of a `ManiSkillSim` (GPU) or a `CpuWorkerPool` (CPU); build it with `make_env`."""
+
+    def __init__(self, sim: ManiSkillSim | CpuWorkerPool, backend: str, seed: int | None = None):
+        super().__init__(device=sim.device, batch_size=torch.Size([sim.num_envs]))
+        self.sim = sim
+        self.backend = backend
+        self.task_id = sim.cfg.task_id
+        self.num_envs = sim.num_envs
+        self._seed_rng = np.random.default_rng(seed)
+        self._first_seed = 0 if seed is None else int(seed)
+        self._first_reset = True
+        probe = sim.reset(self._draw_seeds(self.num_envs))
+        self._instructions = sim.instructions
+        self._make_specs(probe)
+
+    # -- public helpers ---------------------------------------------------------------------------
+    @property
+    def instructions(self) -> list[str]:
+        """Current per-env instructions (they change on reset for tasks that randomise them)."""
+        return list(self._instructions)
+
+    @property
+    def max_episode_steps(self) -> int | None:
+        return self.sim.max_episode_steps
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.sim.cameras)
+
+    # -- EnvBase hooks ----------------------------------------------------------------------------
+    def _make_specs(self, probe: Readout) -> None:
+        dev = self.device
+        n = self.num_envs
+        obs = Composite(shape=(n,), device=dev)
+        for key, value in probe.items():
+            obs[key] = _leaf_spec(value, dev)
+        obs["instruction"] = NonTensor(shape=(n,), example_data=self._instructions[0], device=dev)
+        self.observation_spec = obs
+        low = torch.as_tensor(self.sim.action_low, device=dev).expand(n, -1)
+        high = torch.as_tensor(self.sim.action_high, device=dev).expand(n, -1)
+        self.action_spec = Bounded(low=low, high=high, shape=low.shape, dtype=torch.float32, device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
+
+    def _draw_seeds(self, count: int) -> np.ndarray:
+        if self._first_reset:
+            # The first episode of env i gets seed + i: easy to reproduce by hand.
+            self._first_reset = False
+            return self._first_seed + np.arange(count, dtype=np.int64)
+        return self._seed_rng.integers(0, 2**31 - 1, size=count, dtype=np.int64)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        idx = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.num_envs, -1).any(-1)
+            idx = mask.nonzero().squeeze(-1).cpu().numpy()
+        count = self.num_envs if idx is None else len(idx)
+        if tensordict is not None and "reset_seed" in tensordict.keys():
+            seeds = tensordict.get("reset_seed").reshape(self.num_envs).cpu().numpy()
+            seeds = seeds if idx is None else seeds[idx]
+        else:
+            seeds = self._draw_seeds(count)
+        readout = self.sim.reset(seeds, idx)
+        self._instructions = self.sim.instructions
+        out = self._to_tensordict(readout)
+        for key in _STEP_ONLY:  # ManiSkill's reset has no reward/terminated: EnvBase fills done flags
+            out.pop(key, None)
+        zeros = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        bad = ~torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
+        if bad.any():
+            raise NonFiniteActionError(
+                f"non-finite action (NaN/inf) for env(s) {bad.nonzero().flatten().tolist()} of {self.task_id}; "
+                "the simulator was not stepped. Sanitise policy outputs before env.step()."
+            )
+        readout = self.sim.step(action)
+        out = self._to_tensordict(readout)
+        reward = out.pop("reward").reshape(self.num_envs, 1)
+        terminated = out.pop("terminated").reshape(self.num_envs, 1)
+        truncated = out.pop("truncated").reshape(self.num_envs, 1)
+        out.update({"reward": reward, "terminated": terminated, "truncated": truncated, "done": terminated | truncated})
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._seed_rng = np.random.default_rng(seed)
+        self._first_seed = 0 if seed is None else int(seed)
+        self._first_reset = True
+
+    def _to_tensordict(self, readout: Readout) -> TensorDict:
+        td = TensorDict({}, batch_size=[self.num_envs], device=self.device)
+        for key, value in readout.items():
+            td.set(key if len(key) > 1 else key[0], value)
+        td.set("instruction", NonTensorStack(*self._instructions, batch_size=[self.num_envs]))
+        return td
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if getattr(self, "sim", None) is not None:
+            self.sim.close()
+            self.sim = None
+        super().close(raise_if_closed=raise_if_closed) if "raise_if_closed" in EnvBase.close.__code__.co_varnames else super().close()
+
+
+def resolve_backend(backend: str) -> str:
+    """`auto` -> `gpu` when CUDA is available, else `cpu`; `gpu` without CUDA is a clear error."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    has_cuda = torch.cuda.is_available()
+    if backend == "auto":
+        return "gpu" if has_cuda else "cpu"
+    if backend == "gpu" and not has_cuda:
+        raise BackendUnavailableError(
+            "backend='gpu' needs a CUDA device for ManiSkill's physx_cuda simulator, and torch sees none "
+            f"(torch {torch.__version__}, cuda available: False). Use backend='cpu' (one worker process per env) "
+            "or backend='auto', or install a CUDA build of torch on a machine with an NVIDIA GPU."
+        )
+    return backend
+
+
+def make_env(
+    task_id: str,
+    num_envs: int = 1,
+    backend: str = "auto",
+    obs: str = "rgb",
+    cameras: tuple[str, ...] | list[str] = ("base",),
+    image_size: int = 256,
+    control_mode: str | None = "pd_ee_delta_pose",
+    seed: int | None = None,
+    max_episode_steps: int | None = None,
+    **env_kwargs: Any,
+) -> ManiSkillEnv:
+    """Make `num_envs` parallel envs of `task_id` as a TorchRL env with `batch_size=[num_envs]`.
+
+    Extra keyword arguments go to the ManiSkill task (e.g. `cue="none"` for PressButtonsInOrder-v1).
+    """
+    from hifvla_ms.envs.registry import check_task_id
+
+    check_task_id(task_id)  # fail fast, before any worker starts
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if image_size < 16:
+        raise ValueError(f"image_size must be >= 16 px, got {image_size}")
+    chosen = resolve_backend(backend)
+    cfg = SimConfig(
+        task_id=task_id,
+        obs=obs,
+        cameras=tuple(cameras),
+        image_size=image_size,
+        control_mode=control_mode,
+        sim_backend="physx_cuda" if chosen == "gpu" else "physx_cpu",
+        render_backend="gpu" if chosen == "gpu" else "cpu",
+        num_envs=num_envs if chosen == "gpu" else 1,
+        max_episode_steps=max_episode_steps,
+        env_kwargs=dict(env_kwargs),
+    )
+    sim = ManiSkillSim(cfg) if chosen == "gpu" else CpuWorkerPool(cfg, num_envs)
+    try:
+        return ManiSkillEnv(sim, backend=chosen, seed=seed)
+    except BaseException:
+        sim.close()
+        raise

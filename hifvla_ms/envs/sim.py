@@ -1,0 +1,157 @@
+"""One ManiSkill env (any `num_envs`) read out as a flat dict of batched tensors.
+
+Both backends use this: the GPU backend holds one `physx_cuda` env with N sub-envs, and each CPU
+worker process holds one `physx_cpu` env with a single sub-env. Keeping the read-out in one place
+is what makes the TensorDict keys identical on both backends.
+
+Read-out keys (tuples are nested TensorDict keys; leading dim is the sub-env):
+  ("observation",)          float32 [N, D]   proprioception + task extras (obs="rgb") or full state (obs="state")
+  ("rgb", <camera>)         uint8 [N, H, W, 3] one per requested camera (obs="rgb" only)
+  ("info", <key>)           per-env task info from `evaluate()` (success, fail, subgoals, ...)
+  ("privileged", <key>)     privileged task state for scripted experts (tasks that define it)
+  ("episode_seed",)         int64 [N]
+  ("reward",), ("terminated",), ("truncated",)   [N] (step only)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+Readout = dict[tuple[str, ...], torch.Tensor]
+
+OBS_MODES = {"rgb": "rgb", "state": "state"}
+
+
+@dataclass
+class SimConfig:
+    """Everything needed to build the same ManiSkill env in this process or in a worker."""
+
+    task_id: str
+    obs: str = "rgb"
+    cameras: tuple[str, ...] = ("base",)
+    image_size: int = 256
+    control_mode: str | None = "pd_ee_delta_pose"
+    sim_backend: str = "physx_cpu"
+    render_backend: str = "cpu"
+    num_envs: int = 1
+    max_episode_steps: int | None = None
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+def build_maniskill_env(cfg: SimConfig):
+    """`gym.make` the ManiSkill env described by `cfg` (registers our tasks first)."""
+    import gymnasium as gym
+
+    from hifvla_ms.envs.registry import check_task_id
+
+    check_task_id(cfg.task_id)
+    if cfg.obs not in OBS_MODES:
+        raise ValueError(f"obs must be one of {sorted(OBS_MODES)}, got {cfg.obs!r}")
+    kwargs: dict[str, Any] = dict(
+        num_envs=cfg.num_envs,
+        obs_mode=OBS_MODES[cfg.obs],
+        sim_backend=cfg.sim_backend,
+        # State-only envs never render: skipping the render system saves start-up time and memory.
+        render_backend=cfg.render_backend if cfg.obs == "rgb" else "none",
+        sensor_configs=dict(width=cfg.image_size, height=cfg.image_size),
+        **cfg.env_kwargs,
+    )
+    if cfg.control_mode is not None:
+        kwargs["control_mode"] = cfg.control_mode
+    if cfg.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = cfg.max_episode_steps
+    return gym.make(cfg.task_id, **kwargs)
+
+
+def resolve_cameras(env, cameras: tuple[str, ...]) -> dict[str, str]:
+    """Map requested camera names to the env's sensor names ("base" also matches "base_camera")."""
+    sensors = list(env.unwrapped._sensors.keys())
+    out = {}
+    for name in cameras:
+        for candidate in (name, f"{name}_camera"):
+            if candidate in sensors:
+                out[name] = candidate
+                break
+        else:
+            raise ValueError(
+                f"camera {name!r} not found in task {env.unwrapped.spec.id}; its cameras are {sensors}"
+            )
+    return out
+
+
+class ManiSkillSim:
+    """A ManiSkill env with explicit per-env seeds, read out as `Readout` dicts."""
+
+    def __init__(self, cfg: SimConfig):
+        from mani_skill.utils import common
+
+        self._common = common
+        self.cfg = cfg
+        self.env = build_maniskill_env(cfg)
+        self.base = self.env.unwrapped
+        self.num_envs = self.base.num_envs
+        self.device = self.base.device
+        self.cameras = resolve_cameras(self.env, cfg.cameras) if cfg.obs == "rgb" else {}
+        self.seeds = np.zeros(self.num_envs, dtype=np.int64)
+        space = self.base.single_action_space
+        self.action_low = np.asarray(space.low, dtype=np.float32)
+        self.action_high = np.asarray(space.high, dtype=np.float32)
+        self.max_episode_steps = int(self.env._max_episode_steps) if hasattr(self.env, "_max_episode_steps") else None
+
+    @property
+    def instructions(self) -> list[str]:
+        """Per-env natural-language instruction (tasks without one get their id)."""
+        got = getattr(self.base, "instructions", None)
+        if got is None:
+            return [self.cfg.task_id] * self.num_envs
+        return list(got)
+
+    def reset(self, seeds: np.ndarray, env_idx: np.ndarray | None = None) -> Readout:
+        """Reset the sub-envs `env_idx` (all if None) with the given episode seeds."""
+        if env_idx is None:
+            env_idx = np.arange(self.num_envs)
+        env_idx = np.asarray(env_idx, dtype=np.int64)
+        self.seeds[env_idx] = np.asarray(seeds, dtype=np.int64)
+        options = {}
+        if len(env_idx) < self.num_envs:
+            # ManiSkill rebuilds every env's episode RNG from the full seed list; only env_idx are re-initialised.
+            options["env_idx"] = torch.as_tensor(env_idx, device=self.device)
+        obs, info = self.env.reset(seed=[int(s) for s in self.seeds], options=options)
+        return self._read(obs, info)
+
+    def step(self, action: torch.Tensor | np.ndarray) -> Readout:
+        action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        out = self._read(obs, info)
+        out[("reward",)] = torch.as_tensor(reward, dtype=torch.float32, device=self.device).reshape(self.num_envs)
+        out[("terminated",)] = torch.as_tensor(terminated, device=self.device).reshape(self.num_envs).bool()
+        out[("truncated",)] = torch.as_tensor(truncated, device=self.device).reshape(self.num_envs).bool()
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+    def _read(self, obs, info: dict) -> Readout:
+        n, dev = self.num_envs, self.device
+        out: Readout = {}
+        if self.cfg.obs == "state":
+            out[("observation",)] = obs.to(dev, torch.float32).reshape(n, -1)
+        else:
+            proprio = {k: obs[k] for k in ("agent", "extra") if k in obs}
+            flat = self._common.flatten_state_dict(proprio, use_torch=True, device=dev)
+            out[("observation",)] = flat.to(torch.float32).reshape(n, -1)
+            for name, sensor in self.cameras.items():
+                out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev)
+        for key, value in info.items():
+            if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == n:
+                out[("info", key)] = value.to(dev)
+        privileged = getattr(self.base, "privileged_state", None)
+        if callable(privileged):
+            for key, value in privileged().items():
+                out[("privileged", key)] = value.to(dev)
+        out[("episode_seed",)] = torch.as_tensor(self.seeds, device=dev)
+        return out

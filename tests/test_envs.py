@@ -1,0 +1,117 @@
+"""The batched-env layer on the CPU backend with N=2 worker processes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from hifvla_ms.envs import BackendUnavailableError, NonFiniteActionError, UnknownTaskError, make_env
+
+TASK = "PushCube-v1"
+
+
+@pytest.fixture(scope="module")
+def rgb_env():
+    env = make_env(TASK, num_envs=2, backend="cpu", obs="rgb", image_size=64, seed=11)
+    yield env
+    env.close()
+
+
+def test_check_env_specs_and_keys(rgb_env):
+    check_env_specs(rgb_env)
+    td = rgb_env.reset()
+    assert td.batch_size == torch.Size([2])
+    assert td["rgb", "base"].shape == (2, 64, 64, 3) and td["rgb", "base"].dtype == torch.uint8
+    assert td["observation"].dtype == torch.float32 and td["observation"].shape[0] == 2
+    assert td["info", "success"].shape == (2,)
+    assert len(td["instruction"]) == 2 and isinstance(td["instruction"][0], str)
+    assert rgb_env.backend == "cpu"
+
+
+def test_partial_reset_leaves_other_env_untouched(rgb_env):
+    td = rgb_env.reset(TensorDict({"reset_seed": torch.tensor([100, 101])}, batch_size=[2]))
+    for _ in range(3):
+        td = rgb_env.rand_step(td)["next"]
+    before = td.clone()
+    reset_td = TensorDict({"_reset": torch.tensor([[False], [True]]), "reset_seed": torch.tensor([0, 555])},
+                          batch_size=[2])
+    after = rgb_env.reset(reset_td)
+    # env 0 keeps its state, step count and seed; env 1 restarts with the requested seed
+    assert torch.equal(after["observation"][0], before["observation"][0])
+    assert torch.equal(after["rgb", "base"][0], before["rgb", "base"][0])
+    assert after["info", "elapsed_steps"].tolist() == [3, 0]
+    assert after["episode_seed"].tolist() == [100, 555]
+    assert not torch.equal(after["observation"][1], before["observation"][1])
+    # and stepping continues from there for env 0 (its step count goes on)
+    nxt = rgb_env.rand_step(after)["next"]
+    assert nxt["info", "elapsed_steps"].tolist() == [4, 1]
+
+
+def test_same_seed_gives_identical_first_observations(rgb_env):
+    first = rgb_env.reset(TensorDict({"reset_seed": torch.tensor([7, 8])}, batch_size=[2]))
+    other = make_env(TASK, num_envs=1, backend="cpu", obs="rgb", image_size=64, seed=7)
+    try:
+        solo = other.reset()
+        assert solo["episode_seed"].tolist() == [7]
+        # env 0 of the pair and the solo env got seed 7: same initial state, same pixels
+        assert torch.equal(solo["observation"][0], first["observation"][0])
+        assert torch.equal(solo["rgb", "base"][0], first["rgb", "base"][0])
+        assert not torch.equal(first["observation"][0], first["observation"][1])
+    finally:
+        other.close()
+
+
+def test_seeded_env_reproduces_its_seed_stream():
+    envs = [make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=3) for _ in range(2)]
+    try:
+        a, b = (e.reset() for e in envs)
+        assert a["episode_seed"].tolist() == [3, 4]
+        assert torch.equal(a["observation"], b["observation"])
+        a2, b2 = (e.reset() for e in envs)  # later seeds come from the seeded generator
+        assert torch.equal(a2["episode_seed"], b2["episode_seed"])
+        assert torch.equal(a2["observation"], b2["observation"])
+    finally:
+        for e in envs:
+            e.close()
+
+
+def test_rendered_frame_is_not_blank(rgb_env):
+    frame = rgb_env.reset()["rgb", "base"][0].numpy().astype(np.float32)
+    assert frame.std() > 20.0, "frame looks blank"
+    # ManiSkill's table scene has a light wooden table top: warm pixels with red > blue
+    warm = (frame[..., 0] > 120) & (frame[..., 0] > frame[..., 2] + 15)
+    assert warm.mean() > 0.05, f"table colour missing (warm share {warm.mean():.3f})"
+
+
+def test_nan_action_never_reaches_the_simulator(rgb_env):
+    td = rgb_env.reset()
+    steps_before = td["info", "elapsed_steps"].clone()
+    action = torch.zeros(2, rgb_env.action_spec.shape[-1])
+    action[1, 0] = float("nan")
+    with pytest.raises(NonFiniteActionError, match=r"env\(s\) \[1\]"):
+        rgb_env.step(td.set("action", action))
+    nxt = rgb_env.rand_step(td)["next"]
+    assert (nxt["info", "elapsed_steps"] == steps_before + 1).all()
+
+
+def test_unknown_task_lists_known_ones():
+    with pytest.raises(UnknownTaskError) as err:
+        make_env("PushCub-v1", num_envs=1, backend="cpu")
+    msg = str(err.value)
+    assert "PushCub-v1" in msg and "Did you mean 'PushCube-v1'" in msg and "PickCube-v1" in msg
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_gpu_backend_without_cuda_is_a_clear_error():
+    with pytest.raises(BackendUnavailableError, match="backend='cpu'"):
+        make_env(TASK, num_envs=4, backend="gpu")
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        make_env(TASK, backend="tpu")
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        make_env(TASK, num_envs=0, backend="cpu")
