@@ -31,23 +31,30 @@ def test_check_env_specs_and_keys(rgb_env):
     assert rgb_env.backend == "cpu"
 
 
-def test_partial_reset_leaves_other_env_untouched(rgb_env):
-    td = rgb_env.reset(TensorDict({"reset_seed": torch.tensor([100, 101])}, batch_size=[2]))
-    for _ in range(3):
-        td = rgb_env.rand_step(td)["next"]
-    before = td.clone()
-    reset_td = TensorDict({"_reset": torch.tensor([[False], [True]]), "reset_seed": torch.tensor([0, 555])},
-                          batch_size=[2])
-    after = rgb_env.reset(reset_td)
-    # env 0 keeps its state, step count and seed; env 1 restarts with the requested seed
-    assert torch.equal(after["observation"][0], before["observation"][0])
-    assert torch.equal(after["rgb", "base"][0], before["rgb", "base"][0])
-    assert after["info", "elapsed_steps"].tolist() == [3, 0]
-    assert after["episode_seed"].tolist() == [100, 555]
-    assert not torch.equal(after["observation"][1], before["observation"][1])
-    # and stepping continues from there for env 0 (its step count goes on)
-    nxt = rgb_env.rand_step(after)["next"]
-    assert nxt["info", "elapsed_steps"].tolist() == [4, 1]
+def test_partial_reset_leaves_other_env_untouched():
+    # Two identical pairs driven by the same actions; only pair `a` resets env 1 mid-episode.
+    a, b = (make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=100) for _ in range(2))
+    try:
+        gen = torch.Generator().manual_seed(0)
+        actions = [torch.rand(2, a.action_spec.shape[-1], generator=gen) * 2 - 1 for _ in range(4)]
+        ta, tb = a.reset(), b.reset()
+        for act in actions[:3]:
+            ta = a.step(ta.set("action", act))["next"]
+            tb = b.step(tb.set("action", act))["next"]
+        ta = ta.set("_reset", torch.tensor([[False], [True]])).set("reset_seed", torch.tensor([0, 555]))
+        ta = a.reset(ta)
+        assert ta["info", "elapsed_steps"].tolist() == [3, 0]
+        assert ta["episode_seed"].tolist() == [100, 555]
+        ta = a.step(ta.set("action", actions[3]))["next"]
+        tb = b.step(tb.set("action", actions[3]))["next"]
+        # env 0 of `a` went on exactly like env 0 of `b`; env 1 restarted
+        assert torch.equal(ta["observation"][0], tb["observation"][0])
+        assert not torch.equal(ta["observation"][1], tb["observation"][1])
+        assert ta["info", "elapsed_steps"].tolist() == [4, 1]
+        assert tb["info", "elapsed_steps"].tolist() == [4, 4]
+    finally:
+        a.close()
+        b.close()
 
 
 def test_same_seed_gives_identical_first_observations(rgb_env):

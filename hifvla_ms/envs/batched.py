@@ -59,6 +59,7 @@ class ManiSkillEnv(EnvBase):
         self._first_seed = 0 if seed is None else int(seed)
         self._first_reset = True
         probe = sim.reset(self._draw_seeds(self.num_envs))
+        self._first_reset = True  # the spec probe must not use up the first episodes' seeds
         self._instructions = sim.instructions
         self._make_specs(probe)
 
