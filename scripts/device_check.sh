@@ -8,19 +8,23 @@ OUT="${OUT:-/tmp/device_out}"; mkdir -p "$OUT"
 if [ -d wheels ]; then python3 -m pip install -q --no-index --find-links wheels mani-skill sapien torchrl tensordict av 2>&1 | tail -3; fi
 export PYTHONPATH="$(pwd)"
 nvidia-smi -L | tee "$OUT/gpu.txt"
-python3 - <<'PY' 2>&1 | tee "$OUT/gpu_env.txt"
-import time, torch
+# One physx_cuda env per process: PhysX GPU cannot be re-initialised inside a process.
+for n in 16 256; do
+  for obs in state rgb; do
+    python3 - "$n" "$obs" <<'PY' 2>&1 | tee -a "$OUT/gpu_env.txt"
+import sys, time, torch
 from hifvla_ms.envs import make_env
 from torchrl.envs.utils import check_env_specs
-for n in (16, 256):
-    for obs in ("state", "rgb"):
-        env = make_env("PushCube-v1", num_envs=n, backend="gpu", obs=obs, image_size=128, seed=0)
-        if n == 16 and obs == "state":
-            check_env_specs(env)
-        td = env.reset(); t = time.perf_counter()
-        for _ in range(50):
-            td = env.rand_step(td)["next"]
-        torch.cuda.synchronize()
-        print(f"gpu N={n} obs={obs}: {50 * n / (time.perf_counter() - t):.0f} env-steps/s")
-        env.close()
+n, obs = int(sys.argv[1]), sys.argv[2]
+env = make_env("PushCube-v1", num_envs=n, backend="gpu", obs=obs, image_size=128, seed=0)
+if n == 16:
+    check_env_specs(env)
+td = env.reset(); t = time.perf_counter()
+for _ in range(50):
+    td = env.rand_step(td)["next"]
+torch.cuda.synchronize()
+print(f"gpu N={n} obs={obs}: {50 * n / (time.perf_counter() - t):.0f} env-steps/s")
+env.close()
 PY
+  done
+done
