@@ -21,8 +21,15 @@ import torch
 def time_ours(task: str, n: int, obs: str, steps: int, repeats: int, image_size: int) -> float:
     from hifvla_ms.envs import make_env
 
-    env = make_env(task, num_envs=n, backend="cpu", obs=obs, image_size=image_size, seed=0,
-                   control_mode="pd_joint_delta_pos")
+    env = make_env(
+        task,
+        num_envs=n,
+        backend="cpu",
+        obs=obs,
+        image_size=image_size,
+        seed=0,
+        control_mode="pd_joint_delta_pos",
+    )
     try:
         td = env.reset()
         rates = []
@@ -43,9 +50,14 @@ def _make_peer_env(task: str, obs: str, image_size: int):
     from mani_skill.utils.wrappers import CPUGymWrapper
 
     def thunk():
-        env = gym.make(task, obs_mode=obs, sim_backend="physx_cpu", control_mode="pd_joint_delta_pos",
-                       render_backend="cpu" if obs == "rgb" else "none",
-                       sensor_configs=dict(width=image_size, height=image_size))
+        env = gym.make(
+            task,
+            obs_mode=obs,
+            sim_backend="physx_cpu",
+            control_mode="pd_joint_delta_pos",
+            render_backend="cpu" if obs == "rgb" else "none",
+            sensor_configs=dict(width=image_size, height=image_size),
+        )
         return CPUGymWrapper(env)
 
     return thunk
@@ -70,7 +82,9 @@ def time_peer(task: str, n: int, obs: str, steps: int, repeats: int, image_size:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--task", default="PushCube-v1")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--state-steps", type=int, default=200)

@@ -16,7 +16,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     args = parser.parse_args(argv)
     r = run_smoke("PushCube-v1", num_envs=2, steps=20, out=args.out / "smoke", backend="auto", image_size=128)
-    print(f"[demo] smoke: backend {r['backend']}, {r['env_steps_per_s']} env-steps/s, {r['frames_per_s']} frames/s")
+    print(
+        f"[demo] smoke: backend {r['backend']}, {r['env_steps_per_s']} env-steps/s, {r['frames_per_s']} frames/s"
+    )
     for p in r["frames"]:
         print(f"[demo] frame: {p}")
     print(f"[demo] outputs in {args.out}/")

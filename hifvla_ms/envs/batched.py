@@ -14,6 +14,7 @@ so a collector that carries observations into the next reset cannot replay an ol
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -58,6 +59,7 @@ class ManiSkillEnv(EnvBase):
         self._seed_rng = np.random.default_rng(seed)
         self._first_seed = 0 if seed is None else int(seed)
         self._first_reset = True
+        self._seed_schedule: Callable[[int], np.ndarray] | None = None
         probe = sim.reset(self._draw_seeds(self.num_envs))
         self._first_reset = True  # the spec probe must not use up the first episodes' seeds
         self._instructions = sim.instructions
@@ -91,9 +93,21 @@ class ManiSkillEnv(EnvBase):
         self.action_spec = Bounded(low=low, high=high, shape=low.shape, dtype=torch.float32, device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
         flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
-        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev
+        )
+
+    def set_seed_schedule(self, schedule: Callable[[int], np.ndarray] | None) -> None:
+        """Take every later episode seed from `schedule(count) -> int64 [count]` (None: back to the default).
+
+        This lets a caller that does not control the reset calls (TorchRL's `Collector` resets
+        finished envs itself) still decide exactly which seeds the episodes get.
+        """
+        self._seed_schedule = schedule
 
     def _draw_seeds(self, count: int) -> np.ndarray:
+        if self._seed_schedule is not None:
+            return np.asarray(self._seed_schedule(count), dtype=np.int64).reshape(count)
         if self._first_reset:
             # The first episode of env i gets seed + i: easy to reproduce by hand.
             self._first_reset = False
@@ -102,11 +116,11 @@ class ManiSkillEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         idx = None
-        if tensordict is not None and "_reset" in tensordict.keys():
+        if tensordict is not None and "_reset" in tensordict:
             mask = tensordict.get("_reset").reshape(self.num_envs, -1).any(-1)
             idx = mask.nonzero().squeeze(-1).cpu().numpy()
         count = self.num_envs if idx is None else len(idx)
-        if tensordict is not None and "reset_seed" in tensordict.keys():
+        if tensordict is not None and "reset_seed" in tensordict:
             seeds = tensordict.get("reset_seed").reshape(self.num_envs).cpu().numpy()
             seeds = seeds if idx is None else seeds[idx]
         else:
@@ -133,7 +147,14 @@ class ManiSkillEnv(EnvBase):
         reward = out.pop("reward").reshape(self.num_envs, 1)
         terminated = out.pop("terminated").reshape(self.num_envs, 1)
         truncated = out.pop("truncated").reshape(self.num_envs, 1)
-        out.update({"reward": reward, "terminated": terminated, "truncated": truncated, "done": terminated | truncated})
+        out.update(
+            {
+                "reward": reward,
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+            }
+        )
         return out
 
     def _set_seed(self, seed: int | None) -> None:
@@ -152,7 +173,9 @@ class ManiSkillEnv(EnvBase):
         if getattr(self, "sim", None) is not None:
             self.sim.close()
             self.sim = None
-        super().close(raise_if_closed=raise_if_closed) if "raise_if_closed" in EnvBase.close.__code__.co_varnames else super().close()
+        super().close(
+            raise_if_closed=raise_if_closed
+        ) if "raise_if_closed" in EnvBase.close.__code__.co_varnames else super().close()
 
 
 def resolve_backend(backend: str) -> str:
@@ -181,11 +204,14 @@ def make_env(
     control_mode: str | None = "pd_ee_delta_pose",
     seed: int | None = None,
     max_episode_steps: int | None = None,
+    record_env_states: bool = False,
     **env_kwargs: Any,
 ) -> ManiSkillEnv:
     """Make `num_envs` parallel envs of `task_id` as a TorchRL env with `batch_size=[num_envs]`.
 
-    Extra keyword arguments go to the ManiSkill task (e.g. `cue="none"` for PressButtonsInOrder-v1).
+    `record_env_states=True` adds the simulator state (`get_state_dict()`) under `env_states/...` at
+    every step, for datasets that replay exactly. Extra keyword arguments go to the ManiSkill task
+    (e.g. `cue="none"` for PressButtonsInOrder-v1).
     """
     from hifvla_ms.envs.registry import check_task_id
 
@@ -205,6 +231,7 @@ def make_env(
         render_backend="gpu" if chosen == "gpu" else "cpu",
         num_envs=num_envs if chosen == "gpu" else 1,
         max_episode_steps=max_episode_steps,
+        record_env_states=record_env_states,
         env_kwargs=dict(env_kwargs),
     )
     sim = ManiSkillSim(cfg) if chosen == "gpu" else CpuWorkerPool(cfg, num_envs)

@@ -21,7 +21,9 @@ def render_probe_frame(size: int = 64) -> tuple[str, np.ndarray]:
     scene.set_ambient_light([0.5, 0.5, 0.5])
     scene.add_directional_light([0, 0.5, -1], [1.0, 1.0, 1.0])
     builder = scene.create_actor_builder()
-    builder.add_box_visual(half_size=[0.2, 0.2, 0.2], material=sapien.render.RenderMaterial(base_color=[1, 0, 0, 1]))
+    builder.add_box_visual(
+        half_size=[0.2, 0.2, 0.2], material=sapien.render.RenderMaterial(base_color=[1, 0, 0, 1])
+    )
     builder.build_kinematic(name="probe_box")
     cam = scene.add_camera("probe", size, size, 1.0, 0.01, 10.0)
     cam.set_local_pose(sapien.Pose([-1.0, 0, 0]))
@@ -48,10 +50,14 @@ def main() -> int:
         return 1
     red = (rgb[..., 0] > 150) & (rgb[..., 1] < 80) & (rgb[..., 2] < 80)
     if red.mean() < 0.05:
-        print(f"[render_check] SAPIEN rendered on {device} but the probe box is missing (red share {red.mean():.3f})",
-              file=sys.stderr)
+        print(
+            f"[render_check] SAPIEN rendered on {device} but the probe box is missing (red share {red.mean():.3f})",
+            file=sys.stderr,
+        )
         return 1
-    print(f"[render_check] SAPIEN renders on '{device}' (probe frame {rgb.shape[1]}x{rgb.shape[0]}, box visible)")
+    print(
+        f"[render_check] SAPIEN renders on '{device}' (probe frame {rgb.shape[1]}x{rgb.shape[0]}, box visible)"
+    )
     return 0
 
 

@@ -9,6 +9,8 @@ Read-out keys (tuples are nested TensorDict keys; leading dim is the sub-env):
   ("rgb", <camera>)         uint8 [N, H, W, 3] one per requested camera (obs="rgb" only)
   ("info", <key>)           per-env task info from `evaluate()` (success, fail, subgoals, ...)
   ("privileged", <key>)     privileged task state for scripted experts (tasks that define it)
+  ("agent", <k>), ("extra", <k>...)  ManiSkill's structured proprioception (obs="rgb"), kept for datasets
+  ("env_states", ...)       `get_state_dict()` leaves (only with `record_env_states=True`)
   ("episode_seed",)         int64 [N]
   ("reward",), ("terminated",), ("truncated",)   [N] (step only)
 """
@@ -39,6 +41,7 @@ class SimConfig:
     render_backend: str = "cpu"
     num_envs: int = 1
     max_episode_steps: int | None = None
+    record_env_states: bool = False
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
@@ -100,7 +103,9 @@ class ManiSkillSim:
         space = self.base.single_action_space
         self.action_low = np.asarray(space.low, dtype=np.float32)
         self.action_high = np.asarray(space.high, dtype=np.float32)
-        self.max_episode_steps = int(self.env._max_episode_steps) if hasattr(self.env, "_max_episode_steps") else None
+        self.max_episode_steps = (
+            int(self.env._max_episode_steps) if hasattr(self.env, "_max_episode_steps") else None
+        )
 
     @property
     def instructions(self) -> list[str]:
@@ -127,7 +132,9 @@ class ManiSkillSim:
         action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
         obs, reward, terminated, truncated, info = self.env.step(action)
         out = self._read(obs, info)
-        out[("reward",)] = torch.as_tensor(reward, dtype=torch.float32, device=self.device).reshape(self.num_envs)
+        out[("reward",)] = torch.as_tensor(reward, dtype=torch.float32, device=self.device).reshape(
+            self.num_envs
+        )
         out[("terminated",)] = torch.as_tensor(terminated, device=self.device).reshape(self.num_envs).bool()
         out[("truncated",)] = torch.as_tensor(truncated, device=self.device).reshape(self.num_envs).bool()
         return out
@@ -144,6 +151,7 @@ class ManiSkillSim:
             proprio = {k: obs[k] for k in ("agent", "extra") if k in obs}
             flat = self._common.flatten_state_dict(proprio, use_torch=True, device=dev)
             out[("observation",)] = flat.to(torch.float32).reshape(n, -1)
+            _flatten_into(out, proprio, ())
             for name, sensor in self.cameras.items():
                 out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev)
         for key, value in info.items():
@@ -153,5 +161,16 @@ class ManiSkillSim:
         if callable(privileged):
             for key, value in privileged().items():
                 out[("privileged", key)] = value.to(dev)
+        if self.cfg.record_env_states:
+            _flatten_into(out, self.base.get_state_dict(), ("env_states",))
         out[("episode_seed",)] = torch.as_tensor(self.seeds, device=dev)
         return out
+
+
+def _flatten_into(out: Readout, tree: dict, prefix: tuple[str, ...]) -> None:
+    """Write the tensor leaves of a nested dict into `out` under tuple keys."""
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            _flatten_into(out, value, (*prefix, key))
+        elif isinstance(value, torch.Tensor):
+            out[(*prefix, key)] = value

@@ -87,7 +87,9 @@ class CpuWorkerPool:
         worker_cfg = SimConfig(**{**cfg.__dict__, "num_envs": 1, "sim_backend": "physx_cpu"})
         for i in range(num_envs):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, worker_cfg), daemon=True, name=f"hifvla-env-{i}")
+            proc = ctx.Process(
+                target=_worker_main, args=(child, worker_cfg), daemon=True, name=f"hifvla-env-{i}"
+            )
             proc.start()
             child.close()
             self._conns.append(parent)
@@ -152,7 +154,9 @@ class CpuWorkerPool:
 
     # -- plumbing ----------------------------------------------------------------------------------
     def _stack(self, reset: bool) -> Readout:
-        keys = [k for k in self._last[0] if not (reset and k in (("reward",), ("terminated",), ("truncated",)))]
+        keys = [
+            k for k in self._last[0] if not (reset and k in (("reward",), ("terminated",), ("truncated",)))
+        ]
         return {k: torch.from_numpy(np.concatenate([d[k] for d in self._last], axis=0)) for k in keys}
 
     def _call(self, i: int, cmd: str, arg):

@@ -1,0 +1,351 @@
+"""`python -m hifvla_ms.collect`: scripted-expert demonstrations into a ManiSkill-compatible dataset.
+
+    python -m hifvla_ms.collect --task PressButtonsInOrder-v1[,CoverAndStack-v1,...] | --recipe default
+        --num-episodes N --num-envs K --backend auto|cpu|gpu --obs rgb|state --cameras base,hand
+        --image-size 256 --motion mpeg4|h264|blockmatch|none --seed S --out DIR
+        [--resume] [--keep-failed] [--policy expert|random]
+
+A TorchRL `Collector` drives the batched env (`hifvla_ms.envs.make_env`) with the policy as a
+TensorDict module; finished episodes are written durably one by one (see `hifvla_ms.data.writer`)
+and consolidated into `DIR/<task>.h5` + `DIR/<task>.json` at the end of each task.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hifvla_ms.data.episode import EpisodeBuilder
+from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
+from hifvla_ms.data.writer import DatasetWriter
+from hifvla_ms.specs import load_spec
+
+CONTROL_MODE = "pd_ee_delta_pose"
+
+
+@dataclass
+class CollectConfig:
+    """One collection run; the fields mirror the command-line flags and the recipe keys."""
+
+    tasks: list[str] = field(default_factory=lambda: ["PressButtonsInOrder-v1"])
+    num_episodes: int = 3
+    num_envs: int = 2
+    backend: str = "auto"
+    obs: str = "rgb"
+    cameras: list[str] = field(default_factory=lambda: ["base", "hand"])
+    image_size: int = 128
+    motion: str = "mpeg4"
+    seed: int = 0
+    out: Path = Path("outputs/collect")
+    resume: bool = False
+    keep_failed: bool = False
+    policy: str = "expert"
+    expert_noise: float = 0.0
+    max_attempts_factor: int = 3
+    frames_per_env_per_batch: int = 16
+
+    def validate(self) -> None:
+        from hifvla_ms.envs.registry import check_task_id
+
+        for t in self.tasks:
+            check_task_id(t)
+        if self.num_episodes < 1 or self.num_envs < 1:
+            raise ValueError("--num-episodes and --num-envs must be >= 1")
+        if self.motion not in MOTION_METHODS:
+            raise ValueError(f"--motion must be one of {MOTION_METHODS}, got {self.motion!r}")
+        if self.obs == "state" and self.motion != "none":
+            raise ValueError(
+                "--obs state records no images, so motion vectors cannot be computed: add --motion none"
+            )
+        if self.policy not in ("expert", "random"):
+            raise ValueError(f"--policy must be 'expert' or 'random', got {self.policy!r}")
+
+
+class SeedSchedule:
+    """Episode seeds `base, base+1, ...` in reset order, skipping seeds a previous run already used."""
+
+    def __init__(self, base: int, used: set[int]):
+        self.next = base
+        self.used = used
+
+    def __call__(self, count: int) -> np.ndarray:
+        out = []
+        while len(out) < count:
+            if self.next not in self.used:
+                out.append(self.next)
+                self.used.add(self.next)
+            self.next += 1
+        return np.asarray(out, dtype=np.int64)
+
+
+def _make_policy(cfg: CollectConfig, task_id: str, num_envs: int, device: torch.device):
+    from hifvla_ms.policies import ExpertPolicy, RandomPolicy
+
+    if cfg.policy == "expert":
+        return ExpertPolicy(
+            task_id, num_envs=num_envs, noise_std=cfg.expert_noise, seed=cfg.seed, device=device
+        )
+    return RandomPolicy(num_envs=num_envs, seed=cfg.seed)
+
+
+def env_info(cfg: CollectConfig, task_id: str, max_episode_steps: int | None, sim_backend: str) -> dict:
+    """RecordEpisode's `env_info`: what `gym.make` needs to rebuild the env for replay."""
+    return dict(
+        env_id=task_id,
+        env_kwargs=dict(
+            obs_mode=cfg.obs,
+            control_mode=CONTROL_MODE,
+            sim_backend=sim_backend,
+            render_mode="rgb_array",
+            sensor_configs=dict(width=cfg.image_size, height=cfg.image_size),
+        ),
+        max_episode_steps=max_episode_steps,
+    )
+
+
+def collect_task(cfg: CollectConfig, task_id: str) -> dict:
+    """Collect `cfg.num_episodes` kept episodes of `task_id` into `cfg.out`; return its summary."""
+    from torchrl.collectors import Collector
+
+    from hifvla_ms.envs import make_env
+
+    out = Path(cfg.out)
+    h5_path = out / f"{task_id}.h5"
+    shard_dir = out / ".shards" / task_id
+    if not cfg.resume and (h5_path.exists() or any(shard_dir.glob("seed_*.h5"))):
+        raise FileExistsError(
+            f"{out} already holds episodes of {task_id}; pass --resume to continue that dataset, "
+            "or choose another --out"
+        )
+    env = make_env(
+        task_id,
+        num_envs=cfg.num_envs,
+        backend=cfg.backend,
+        obs=cfg.obs,
+        cameras=tuple(cfg.cameras),
+        image_size=cfg.image_size,
+        control_mode=CONTROL_MODE,
+        seed=cfg.seed,
+        record_env_states=True,
+    )
+    writer = DatasetWriter(
+        out,
+        task_id,
+        env_info(cfg, task_id, env.max_episode_steps, "physx_cuda" if env.backend == "gpu" else "physx_cpu"),
+        meta=dict(collect_config={k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}),
+    )
+    if cfg.resume:
+        writer.consolidate()  # absorb episodes a killed run left in shards
+    attempts_log = writer.attempts()
+    kept_seeds = writer.kept_seeds()
+    used = set(kept_seeds) | {a["seed"] for a in attempts_log}
+    schedule = SeedSchedule(cfg.seed, used)
+    env.set_seed_schedule(schedule)
+    attempt = max([a["attempt"] for a in attempts_log], default=-1) + 1
+    kept = len(kept_seeds)
+    max_attempts = cfg.num_episodes * cfg.max_attempts_factor + cfg.num_envs
+    policy = _make_policy(cfg, task_id, cfg.num_envs, env.device)
+    builders = [
+        EpisodeBuilder(
+            task_id, CONTROL_MODE, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.obs == "state"
+        )
+        for _ in range(cfg.num_envs)
+    ]
+    new_attempts = successes = env_steps = 0
+    motion_s = 0.0
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=cfg.num_episodes,
+        initial=min(kept, cfg.num_episodes),
+        desc=f"{task_id:<24}",
+        unit="ep",
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
+    collector = None
+    try:
+        if kept < cfg.num_episodes:
+            collector = Collector(
+                env,
+                policy,
+                frames_per_batch=cfg.num_envs * cfg.frames_per_env_per_batch,
+                total_frames=-1,
+                auto_register_policy_transforms=False,
+            )
+            for batch in collector:
+                n_env, n_t = batch.batch_size[:2]
+                env_steps += n_env * n_t
+                for t in range(n_t):
+                    for i in range(n_env):
+                        record = builders[i].add(batch[i, t])
+                        if record is None:
+                            continue
+                        keep = record.succeeded or cfg.keep_failed
+                        successes += record.succeeded
+                        new_attempts += 1
+                        if keep and kept < cfg.num_episodes:
+                            m0 = time.perf_counter()
+                            attach_motion(record, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.motion)
+                            motion_s += time.perf_counter() - m0
+                            writer.write_episode(record, attempt)
+                            kept += 1
+                            bar.update(1)
+                        writer.log_attempt(record.seed, attempt, record.succeeded, keep)
+                        attempt += 1
+                elapsed = time.perf_counter() - t0
+                bar.set_postfix(
+                    success=f"{successes / max(new_attempts, 1):.0%}", steps_s=f"{env_steps / elapsed:.1f}"
+                )
+                if kept >= cfg.num_episodes or new_attempts >= max_attempts:
+                    break
+    finally:
+        bar.close()
+        if collector is not None:
+            collector.shutdown()
+        env.close()
+    total = writer.consolidate()
+    wall = time.perf_counter() - t0
+    if kept < cfg.num_episodes:
+        print(
+            f"warning: {task_id}: only {kept}/{cfg.num_episodes} episodes kept after {new_attempts} attempts "
+            f"(success {successes / max(new_attempts, 1):.0%}); raise max_attempts_factor or check the policy",
+            file=sys.stderr,
+        )
+    return dict(
+        task=task_id,
+        episodes=total,
+        requested=cfg.num_episodes,
+        attempts=new_attempts,
+        success_rate=round(successes / new_attempts, 4) if new_attempts else None,
+        env_steps=env_steps,
+        wall_s=round(wall, 2),
+        env_steps_per_s=round(env_steps / wall, 2) if wall else None,
+        episodes_per_min=round(new_attempts / wall * 60, 2) if wall else None,
+        motion_s=round(motion_s, 3),
+        path=str(out / f"{task_id}.h5"),
+    )
+
+
+def collect(cfg: CollectConfig) -> dict:
+    """Run a whole collection (every task in turn); write and return `DIR/summary.json`."""
+    cfg.validate()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path = out / "summary.json"
+    previous = (
+        json.loads(summary_path.read_text()).get("tasks", {}) if summary_path.exists() and cfg.resume else {}
+    )
+    tasks = dict(previous)
+    for task_id in cfg.tasks:
+        tasks[task_id] = collect_task(cfg, task_id)
+        summary = dict(
+            config={k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}, tasks=tasks
+        )
+        tmp = summary_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        tmp.replace(summary_path)
+    return json.loads(summary_path.read_text())
+
+
+def format_summary(summary: dict) -> str:
+    rows = [
+        f"{'task':<26} {'episodes':>8} {'attempts':>8} {'success':>8} {'steps/s':>8} {'ep/min':>7} {'motion s':>8}"
+    ]
+    for t in summary["tasks"].values():
+        sr = "-" if t["success_rate"] is None else f"{t['success_rate']:.0%}"
+        rows.append(
+            f"{t['task']:<26} {t['episodes']:>8} {t['attempts']:>8} {sr:>8} {t['env_steps_per_s'] or 0:>8.1f} "
+            f"{t['episodes_per_min'] or 0:>7.1f} {t['motion_s']:>8.2f}"
+        )
+    return "\n".join(rows)
+
+
+def parse_args(argv: list[str] | None = None) -> CollectConfig:
+    parser = argparse.ArgumentParser(
+        prog="python -m hifvla_ms.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--task", help="comma-separated task ids")
+    parser.add_argument(
+        "--recipe", help="collectors/<name>.toml or a path; its [collect] table gives the defaults"
+    )
+    parser.add_argument("--num-episodes", type=int)
+    parser.add_argument("--num-envs", type=int)
+    parser.add_argument("--backend", choices=("auto", "cpu", "gpu"))
+    parser.add_argument("--obs", choices=("rgb", "state"))
+    parser.add_argument("--cameras", help="comma-separated, e.g. base,hand")
+    parser.add_argument("--image-size", type=int)
+    parser.add_argument("--motion", choices=MOTION_METHODS)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the dataset in --out to the requested count"
+    )
+    parser.add_argument("--keep-failed", action="store_true", default=None)
+    parser.add_argument("--policy", choices=("expert", "random"))
+    parser.add_argument("--expert-noise", type=float)
+    args = parser.parse_args(argv)
+    values: dict = {}
+    if args.recipe:
+        try:
+            values.update(load_spec("collectors", args.recipe).get("collect", {}))
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    elif not args.task:
+        parser.error("give --task T[,T...] or --recipe NAME (e.g. --recipe default)")
+    known = set(CollectConfig.__dataclass_fields__)
+    unknown = set(values) - known
+    if unknown:
+        parser.error(f"recipe has unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    flags = dict(
+        tasks=args.task.split(",") if args.task else None,
+        num_episodes=args.num_episodes,
+        num_envs=args.num_envs,
+        backend=args.backend,
+        obs=args.obs,
+        cameras=args.cameras.split(",") if args.cameras else None,
+        image_size=args.image_size,
+        motion=args.motion,
+        seed=args.seed,
+        out=args.out,
+        keep_failed=args.keep_failed,
+        policy=args.policy,
+        expert_noise=args.expert_noise,
+    )
+    values.update({k: v for k, v in flags.items() if v is not None})
+    values["resume"] = args.resume
+    cfg = CollectConfig(**values)
+    cfg.out = Path(cfg.out)
+    try:
+        cfg.validate()
+    except ValueError as exc:  # includes UnknownTaskError, which lists the known ids
+        parser.error(str(exc))
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_args(argv)
+    try:
+        summary = collect(cfg)
+    except FileExistsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary(summary))
+    print(
+        f"dataset: {cfg.out}/  (summary: {cfg.out / 'summary.json'}; check it with "
+        f"`python -m hifvla_ms.data validate {cfg.out}`)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

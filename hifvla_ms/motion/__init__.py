@@ -1,0 +1,39 @@
+"""Motion vectors in HiF-VLA's format: codec extraction (offline and streaming), a torch block
+matcher for GPU-parallel envs, the hindsight window, foresight targets and an arrow overlay.
+
+All grids are ``[2, Gh, Gw]`` float32 per frame (x then y, forward displacement), standardised
+with HiF-VLA's mean/std unless ``normalize=False``; see `hifvla_ms.motion.codec` for the semantics.
+"""
+
+from .blockmatch import BlockMatchMotion
+from .codec import (
+    StreamingCodecMotion,
+    extract_video,
+    grid_shape,
+    motion_vectors_to_grid,
+    reencode_window_motion,
+)
+from .constants import BLOCK, DEFAULT_CODEC, DEFAULT_FPS, MV_MEAN, MV_STD
+from .history import MotionHistory, foresight_targets, foresight_targets_all
+from .normalize import standardize, to_pixels
+from .overlay import draw_motion_arrows
+
+__all__ = [
+    "BLOCK",
+    "DEFAULT_CODEC",
+    "DEFAULT_FPS",
+    "MV_MEAN",
+    "MV_STD",
+    "BlockMatchMotion",
+    "MotionHistory",
+    "StreamingCodecMotion",
+    "draw_motion_arrows",
+    "extract_video",
+    "foresight_targets",
+    "foresight_targets_all",
+    "grid_shape",
+    "motion_vectors_to_grid",
+    "reencode_window_motion",
+    "standardize",
+    "to_pixels",
+]

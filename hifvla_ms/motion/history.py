@@ -1,0 +1,115 @@
+"""HiF-VLA's hindsight window (`MotionHistory`) and foresight targets (`foresight_targets`).
+
+Step t of an episode is the index of the newest frame: t = frames seen since reset - 1. Frame 0
+is the I-frame, its grid is all zeros and it is never part of a window. HiF-VLA's rule
+(``chunk_act_obs`` in training, ``get_mv_feat`` in evaluation):
+
+- hindsight at step t: grids of frames max(1, t-h+1) .. t, with frame 1's grid repeated at the
+  front while fewer than h exist; all zeros at t = 0;
+- foresight at step t: grids of frames t+1 .. t+n. HiF-VLA drops the steps where t+n runs past the
+  episode, so we raise instead of inventing padding.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from ._utils import env_indices
+
+
+class MotionHistory:
+    """Batched ring buffer of motion grids returning HiF-VLA's ``[N, h, 2, Gh, Gw]`` window.
+
+    Call `push` once per observed frame and env, frame 0 included (its grid is ignored, since
+    HiF-VLA's frame-0 grid is zeros by construction). `push` is O(1) per env; `get` gathers the
+    window from the ring. `reset` restarts the listed envs at "no frame seen".
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        h: int,
+        grid: int | tuple[int, int],
+        *,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        if num_envs < 1 or h < 1:
+            raise ValueError(f"num_envs and h must be >= 1, got num_envs={num_envs}, h={h}")
+        gh, gw = (grid, grid) if isinstance(grid, int) else grid
+        self.num_envs, self.h, self.grid = num_envs, h, (gh, gw)
+        self._ring = torch.zeros(num_envs, h, 2, gh, gw, device=device, dtype=dtype)
+        # Frames seen since reset; frame k >= 1 lives in slot (k - 1) % h.
+        self._seen = torch.zeros(num_envs, dtype=torch.long, device=device)
+
+    @property
+    def t(self) -> torch.Tensor:
+        """Current step per env (frames seen - 1); -1 before the first frame."""
+        return self._seen - 1
+
+    def push(self, mv: Any) -> None:
+        """Append this step's grid ``[N, 2, Gh, Gw]`` (torch or numpy) for every env."""
+        mv = torch.as_tensor(mv, device=self._ring.device, dtype=self._ring.dtype)
+        expected = (self.num_envs, 2, *self.grid)
+        if tuple(mv.shape) != expected:
+            raise ValueError(f"mv must have shape {expected} ([N, 2, Gh, Gw]), got {tuple(mv.shape)}")
+        rows = torch.arange(self.num_envs, device=self._ring.device)
+        slot = (self._seen - 1).clamp(min=0) % self.h
+        real = self._seen >= 1  # frame 0's grid is not stored
+        self._ring[rows[real], slot[real]] = mv[real]
+        self._seen += 1
+
+    def get(self) -> torch.Tensor:
+        """The window ``[N, h, 2, Gh, Gw]`` at each env's current step (a new tensor)."""
+        t = self.t.clamp(min=0)[:, None]  # [N, 1]
+        j = torch.arange(self.h, device=self._ring.device)[None]  # [1, h]
+        frame = torch.maximum(t - self.h + 1 + j, torch.ones_like(j))  # frames max(1, t-h+1+j)
+        slot = (frame - 1) % self.h
+        window = self._ring[torch.arange(self.num_envs, device=slot.device)[:, None], slot]
+        return window * (t >= 1).to(window.dtype)[:, :, None, None, None]  # zeros at t <= 0
+
+    def reset(self, env_idx: Any = None) -> None:
+        """Forget the listed envs' history (all when None); int, index list or boolean mask."""
+        idx = torch.as_tensor(env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._ring.device)
+        self._seen[idx] = 0
+        self._ring[idx] = 0
+
+
+def _check_motion(motion: Any) -> torch.Tensor | np.ndarray:
+    if motion.ndim != 4 or motion.shape[1] != 2:
+        raise ValueError(f"motion must be a trajectory's grids [T+1, 2, Gh, Gw], got {tuple(motion.shape)}")
+    return motion
+
+
+def foresight_targets(motion: Any, t: int, n: int) -> Any:
+    """Grids of frames t+1..t+n from one recorded trajectory ``[T+1, 2, Gh, Gw]`` -> ``[n, 2, Gh, Gw]``.
+
+    Row k of `motion` is frame k's grid (row 0 the zero I-frame grid), as `extract_video` returns.
+    Raises when t+n is past the last frame: HiF-VLA never trains on those steps.
+    """
+    motion = _check_motion(motion)
+    last = motion.shape[0] - 1
+    if t < 0 or t + n > last:
+        raise ValueError(
+            f"foresight t+1..t+n = {t + 1}..{t + n} needs frames up to {t + n}, trajectory ends at {last}"
+        )
+    return motion[t + 1 : t + n + 1]
+
+
+def foresight_targets_all(motion: Any, n: int) -> Any:
+    """Foresight for every usable step at once: ``[T+1-n, n, 2, Gh, Gw]``, row t = frames t+1..t+n.
+
+    The steps t = 0 .. T-n, the ones HiF-VLA keeps (``effective_traj_len`` in its ``chunk_act_obs``).
+    Works for numpy arrays and torch tensors (fancy indexing).
+    """
+    motion = _check_motion(motion)
+    steps = motion.shape[0] - n
+    if steps < 1:
+        raise ValueError(f"need more than n = {n} frames for any foresight target, got {motion.shape[0]}")
+    index = np.arange(steps)[:, None] + np.arange(1, n + 1)[None]
+    if isinstance(motion, torch.Tensor):
+        return motion[torch.as_tensor(index, device=motion.device)]
+    return motion[index]

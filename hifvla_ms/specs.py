@@ -1,0 +1,51 @@
+"""Find the user-editable specs (`tasks/`, `collectors/`, `eval/`) in the checkout or the wheel.
+
+A spec argument may be a path (used as is), or a bare name such as `default` that is looked up in
+`./<kind>/` first (the user's working copy) and then in the copies shipped inside the package.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+KINDS = ("tasks", "collectors", "eval")
+# Symlinks to the top-level folders in a checkout; setuptools copies their files into the wheel.
+PACKAGED = Path(__file__).parent / "shipped_specs"
+
+
+def find_spec(kind: str, name: str) -> Path:
+    """Resolve a spec name or path of `kind` to an existing TOML file, or raise FileNotFoundError."""
+    if kind not in KINDS:
+        raise ValueError(f"spec kind must be one of {KINDS}, got {kind!r}")
+    given = Path(name)
+    if given.suffix == ".toml" and given.exists():
+        return given
+    stem = given.stem if given.suffix == ".toml" else given.name
+    candidates = [Path.cwd() / kind / f"{stem}.toml", PACKAGED / kind / f"{stem}.toml"]
+    for c in candidates:
+        if c.exists():
+            return c
+    available = sorted(
+        {p.stem for d in (Path.cwd() / kind, PACKAGED / kind) if d.exists() for p in d.glob("*.toml")}
+    )
+    raise FileNotFoundError(
+        f"no {kind} spec {name!r}; looked in {[str(c) for c in candidates]}. Available: {available}"
+    )
+
+
+def load_spec(kind: str, name: str) -> dict:
+    """Load a TOML spec (see `find_spec`); the result has `_path` set to the file it came from."""
+    path = find_spec(kind, name)
+    with open(path, "rb") as fh:
+        try:
+            doc = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path} is not valid TOML: {exc}") from exc
+    doc["_path"] = str(path)
+    return doc

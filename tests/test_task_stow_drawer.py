@@ -1,0 +1,92 @@
+"""StowCubeInDrawer-v1: contract checks plus the subgoal chain and the off-table failure."""
+
+from __future__ import annotations
+
+import torch
+from mani_skill.utils.structs import Pose
+from task_helpers import (
+    check_expert_solves,
+    check_renders_both_cameras,
+    check_replay_reproduces_success,
+    check_reset_and_step,
+    check_state_dict_round_trip,
+    check_suite_entry,
+    make_env,
+    run_expert,
+)
+
+from hifvla_ms.envs.tasks.base import FailReason
+
+TASK = "StowCubeInDrawer-v1"
+
+
+def test_reset_and_step():
+    check_reset_and_step(TASK)
+
+
+def test_suite_entry_matches_env():
+    check_suite_entry(TASK)
+
+
+def test_renders_both_cameras():
+    check_renders_both_cameras(TASK)
+
+
+def _cube_into_shut_drawer(base) -> None:
+    """Teleport the cube onto the tray floor of the (shut) drawer."""
+    local = Pose.create_from_pq(
+        p=torch.tensor([[base.tray_front_x + 0.06, 0.0, base.TRAY_FLOOR_TOP_Z_M + 0.021]])
+    )
+    base.cube.set_pose(base.drawer_link.pose * local)
+
+
+def test_chain_blocks_out_of_order_subgoals():
+    """A cube already inside the shut drawer satisfies the last condition, but nothing latches
+    before the drawer has been opened; opening it then latches the chain in order."""
+    env = make_env(TASK)
+    base = env.unwrapped
+    env.reset(seed=0)
+    _cube_into_shut_drawer(base)
+    for _ in range(5):
+        _, _, _, _, info = env.step(torch.zeros(1, 7))
+    assert bool(info["cube_inside"][0]) and float(info["drawer_opening"][0]) < base.CLOSED_THRESHOLD_M
+    assert not info["subgoals"].any()
+    base.cabinet.set_qpos(torch.tensor([[0.13]]))
+    _, _, _, _, info = env.step(torch.zeros(1, 7))
+    assert info["subgoals"][0].tolist() == [True, True, False]
+    base.cabinet.set_qpos(torch.tensor([[0.0]]))
+    _, _, terminated, _, info = env.step(torch.zeros(1, 7))
+    assert bool(info["success"][0]) and bool(terminated[0])
+    steps = base.subgoal_steps[0].tolist()
+    assert steps[0] == steps[1] < steps[2]
+    env.close()
+
+
+def test_expert_latches_subgoals_in_order():
+    result = run_expert(TASK, seed=5)
+    assert result["success"]
+    opened, inside, closed = result["subgoal_steps"]
+    assert 0 < opened < inside < closed == result["length"]
+
+
+def test_cube_off_table_fails():
+    env = make_env(TASK)
+    base = env.unwrapped
+    env.reset(seed=0)
+    base.cube.set_pose(Pose.create_from_pq(p=torch.tensor([[0.0, -0.8, -0.3]])))
+    _, _, terminated, _, info = env.step(torch.zeros(1, 7))
+    assert bool(info["fail"][0]) and bool(terminated[0])
+    assert int(info["fail_reason"][0]) == FailReason.OBJECT_OFF_TABLE
+    env.close()
+
+
+def test_state_dict_round_trip():
+    check_state_dict_round_trip(TASK, min_subgoals=2)
+
+
+def test_replay_reproduces_success():
+    check_replay_reproduces_success(TASK, seed=1)
+
+
+def test_expert_solves_fixed_seeds():
+    check_expert_solves(TASK)
