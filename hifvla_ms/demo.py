@@ -1,28 +1,39 @@
-"""`make demo`: the main job on an embedded default, small enough for a few minutes on 2 cores.
+"""`make demo`: the main job on its embedded default, a few minutes on 2 cores.
 
-Today it runs the smoke path (2 CPU envs of PushCube-v1, 20 random steps, one PNG per env).
+1. Collect the default recipe (`collectors/default.toml`: 3 expert episodes of each of the four
+   tasks, 2 CPU envs, 128 px, base + hand cameras, MPEG-4 motion vectors) into `outputs/demo/data`.
+2. Validate the dataset and print where it went.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 from pathlib import Path
 
-from hifvla_ms.envs.smoke import run_smoke
+from hifvla_ms.collect import CollectConfig, collect, format_summary
+from hifvla_ms.data import validate_dataset
+from hifvla_ms.specs import load_spec
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    parser.add_argument("--episodes", type=int, default=None, help="override the recipe's episodes per task")
     args = parser.parse_args(argv)
-    r = run_smoke("PushCube-v1", num_envs=2, steps=20, out=args.out / "smoke", backend="auto", image_size=128)
-    print(
-        f"[demo] smoke: backend {r['backend']}, {r['env_steps_per_s']} env-steps/s, {r['frames_per_s']} frames/s"
-    )
-    for p in r["frames"]:
-        print(f"[demo] frame: {p}")
-    print(f"[demo] outputs in {args.out}/")
-    return 0
+    recipe = load_spec("collectors", "default")["collect"]
+    data_dir = args.out / "data"
+    if data_dir.exists():
+        shutil.rmtree(data_dir)  # the demo always starts from scratch
+    cfg = CollectConfig(**{**recipe, "out": data_dir})
+    if args.episodes:
+        cfg.num_episodes = args.episodes
+    summary = collect(cfg)
+    print(format_summary(summary))
+    problems, _ = validate_dataset(data_dir)
+    print(f"[demo] dataset: {data_dir}/ ({'valid' if not problems else f'{len(problems)} problems'}); "
+          f"inspect it with `python -m hifvla_ms.data inspect {data_dir}`")
+    return 0 if not problems else 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,87 @@
+"""Supply the history a policy declares (`PolicyRequirements.history`) from live observations.
+
+The evaluator (and DAgger's collector) call `HistorySupplier.update(td)` once per env step, before
+the policy. It writes the same keys `hifvla_ms.data.loader.WindowDataset` yields for training:
+
+  hindsight/<cam>   float32 [N, h, 2, G, G]  (history="motion"): streaming codec motion, one live
+                    encoder/decoder per env, into a `MotionHistory` window; cost flat in h
+  frames/<cam>      uint8 [N, h, H, W, 3]    (history="frames"): the h frames before the current one
+
+Episode starts are read from `info/elapsed_steps == 0`, so streams restart exactly when envs reset.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict import TensorDictBase
+
+from hifvla_ms.motion import MotionHistory, StreamingCodecMotion
+from hifvla_ms.policies.base import PolicyRequirements, episode_starts
+
+
+class HistorySupplier:
+    """Per-env motion or frame history for N envs, updated one step at a time."""
+
+    def __init__(self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4"):
+        self.req = requirements
+        self.num_envs = num_envs
+        self.h = requirements.history_length
+        self.codec = codec
+        self.motion_s = 0.0  # time spent in motion extraction since construction
+        self.motion_calls = 0
+        self._streams: dict[str, StreamingCodecMotion] = {}
+        self._windows: dict[str, MotionHistory] = {}
+        self._frames: dict[str, torch.Tensor] = {}
+
+    @property
+    def active(self) -> bool:
+        return self.req.history != "none" and self.h > 0
+
+    def update(self, td: TensorDictBase) -> TensorDictBase:
+        """Add this step's history keys to `td` (in place) and return it."""
+        if not self.active:
+            return td
+        starts = episode_starts(td).cpu()
+        for cam in self.req.cameras:
+            frame = td.get(("rgb", cam))
+            if self.req.history == "motion":
+                td.set(("hindsight", cam), self._motion(cam, frame, starts).to(td.device))
+            else:
+                td.set(("frames", cam), self._frame_window(cam, frame, starts))
+        return td
+
+    def _motion(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        t0 = time.perf_counter()
+        if cam not in self._streams:
+            self._streams[cam] = StreamingCodecMotion(self.num_envs, tuple(frame.shape[1:3]), codec=self.codec)
+            grid = self._streams[cam].grid
+            self._windows[cam] = MotionHistory(self.num_envs, self.h, grid)
+        if starts.any():
+            idx = starts.nonzero().squeeze(-1).numpy()
+            self._streams[cam].reset(idx)
+            self._windows[cam].reset(idx)
+        mv = self._streams[cam].step(frame.cpu().numpy())
+        self._windows[cam].push(mv)
+        window = self._windows[cam].get()
+        self.motion_s += time.perf_counter() - t0
+        self.motion_calls += 1
+        return window
+
+    def _frame_window(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        # Window of the h frames *before* the current one; at an episode start it is the first
+        # frame repeated (the loader's rule: frames t-h..t-1 clamped to frame 0).
+        if cam not in self._frames:
+            self._frames[cam] = frame.unsqueeze(1).repeat(1, self.h, 1, 1, 1)
+            self._prev = {}
+        buf = self._frames[cam]
+        prev = self._prev.get(cam)
+        if prev is not None:
+            buf = torch.cat([buf[:, 1:], prev.unsqueeze(1)], dim=1)
+        start_idx = starts.nonzero().squeeze(-1).to(buf.device)
+        if start_idx.numel():
+            buf[start_idx] = frame[start_idx].unsqueeze(1).repeat(1, self.h, 1, 1, 1)
+        self._frames[cam] = buf
+        self._prev[cam] = frame.clone()
+        return buf.clone()
