@@ -34,6 +34,7 @@ class HistorySupplier:
         self._streams: dict[str, StreamingCodecMotion] = {}
         self._windows: dict[str, MotionHistory] = {}
         self._frames: dict[str, torch.Tensor] = {}
+        self._prev: dict[str, torch.Tensor] = {}
 
     @property
     def active(self) -> bool:
@@ -74,7 +75,6 @@ class HistorySupplier:
         # frame repeated (the loader's rule: frames t-h..t-1 clamped to frame 0).
         if cam not in self._frames:
             self._frames[cam] = frame.unsqueeze(1).repeat(1, self.h, 1, 1, 1)
-            self._prev = {}
         buf = self._frames[cam]
         prev = self._prev.get(cam)
         if prev is not None:
