@@ -99,8 +99,12 @@ class EpisodeBuilder:
         self._obs.append(obs)
         self._states.append(_leaves(obs_td, "env_states"))
 
-    def add(self, step_td: TensorDictBase) -> EpisodeRecord | None:
-        """Add one env's transition (root obs + action + `next`); return the episode when it ends."""
+    def add(self, step_td: TensorDictBase, end: bool | None = None) -> EpisodeRecord | None:
+        """Add one env's transition (root obs + action + `next`); return the episode when it ends.
+
+        The episode ends when `next/done` is set, or exactly when `end` says so if it is given
+        (the evaluator runs episodes to the horizon, past ManiSkill's termination on success).
+        """
         if not self.started:
             self._seed = int(step_td.get("episode_seed"))
             instruction = step_td.get("instruction")
@@ -122,7 +126,7 @@ class EpisodeBuilder:
             step["subgoals"] = nxt.get(("info", "subgoals")).cpu().numpy().astype(bool)
             step["fail_reason"] = nxt.get(("info", "fail_reason")).cpu().numpy()
         self._steps.append(step)
-        if bool(nxt.get("done").any()):
+        if bool(nxt.get("done").any()) if end is None else end:
             record = self._finish()
             self._clear()
             return record

@@ -61,6 +61,7 @@ class BatchedPolicy(TensorDictModuleBase):
         n = self.requirements.chunk
         self.register_buffer("_chunk", torch.zeros(num_envs, n, action_dim), persistent=False)
         self.register_buffer("_cursor", torch.full((num_envs,), n, dtype=torch.long), persistent=False)
+        self.last_query_count = 0
 
     # -- to implement ------------------------------------------------------------------------------
     def predict_chunk(self, td: TensorDictBase, env_idx: torch.Tensor) -> torch.Tensor:
@@ -84,6 +85,7 @@ class BatchedPolicy(TensorDictModuleBase):
         if starts.any():
             self.reset(starts.nonzero().squeeze(-1))
         need = (self._cursor >= self.requirements.chunk).nonzero().squeeze(-1)
+        self.last_query_count = int(need.numel())  # the evaluator times only calls that queried
         if need.numel():
             self._chunk[need] = self.predict_chunk(td, need).to(self._chunk)
             self._cursor[need] = 0

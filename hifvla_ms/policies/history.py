@@ -56,7 +56,9 @@ class HistorySupplier:
     def _motion(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
         if cam not in self._streams:
-            self._streams[cam] = StreamingCodecMotion(self.num_envs, tuple(frame.shape[1:3]), codec=self.codec)
+            self._streams[cam] = StreamingCodecMotion(
+                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec
+            )
             grid = self._streams[cam].grid
             self._windows[cam] = MotionHistory(self.num_envs, self.h, grid)
         if starts.any():

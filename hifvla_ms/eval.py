@@ -1,0 +1,362 @@
+"""`python -m hifvla_ms.eval`: vectorized evaluation with confidence intervals and chain progress.
+
+    python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT
+        --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
+        --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
+        [--video K] [--record] [--shard i/k]
+    python -m hifvla_ms.eval compare DIR_A DIR_B
+    python -m hifvla_ms.eval merge DIR... --out DIR
+
+A task may name a suite variant as `Task-v1:variant` (e.g. `PressButtonsInOrder-v1:no_cue`).
+Outputs: DIR/results.json (schema in eval/README.md), DIR/report.md, DIR/success.png,
+DIR/videos/*.mp4 (--video), DIR/rollouts/ (--record, the dataset format the viewer opens).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from hifvla_ms.evaluation.results import (
+    SCHEMA_VERSION,
+    ResultsError,
+    aggregate,
+    compare_results,
+    git_commit,
+    latency_section,
+    merge_results,
+    versions,
+)
+from hifvla_ms.specs import load_spec
+
+
+@dataclass
+class EvalConfig:
+    """One evaluation run; fields mirror the command-line flags and the protocol keys."""
+
+    policy: str = "expert"
+    tasks: list[str] = field(default_factory=list)
+    suite: str = "hifvla_suite"
+    episodes_per_task: int = 10
+    num_envs: int = 2
+    backend: str = "auto"
+    seed: int = 0
+    out: Path = Path("outputs/eval")
+    video: int = 0
+    record: bool = False
+    shard: tuple[int, int] = (0, 1)
+    image_size: int | None = None
+    warmup_calls: int = 3
+    command: str = ""
+
+
+def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
+    """[(row key, task id, env kwargs, seeds)] for the run: suite seeds, or seed + i off-suite."""
+    from hifvla_ms.envs.registry import check_task_id
+
+    suite = load_spec("tasks", cfg.suite)
+    suite_tasks = suite.get("tasks", {})
+    keys = cfg.tasks or [
+        k for t, spec in suite_tasks.items() for k in [t, *(f"{t}:{v}" for v in spec.get("variants", {}))]
+    ]
+    rows = []
+    for key in keys:
+        task_id, _, variant = key.partition(":")
+        check_task_id(task_id)
+        spec = suite_tasks.get(task_id, {})
+        kwargs = dict(spec.get("env_kwargs", {}))
+        if variant:
+            variants = spec.get("variants", {})
+            if variant not in variants:
+                raise ValueError(
+                    f"{task_id} has no variant {variant!r} in {suite['_path']}; known: {sorted(variants)}"
+                )
+            kwargs.update(variants[variant])
+        seeds = list(spec.get("eval_seeds", []))
+        if len(seeds) < cfg.episodes_per_task:
+            # Off-suite tasks (or more episodes than the suite fixes): deterministic continuation.
+            start = seeds[-1] + 1 if seeds else cfg.seed
+            seeds += list(range(start, start + cfg.episodes_per_task - len(seeds)))
+        rows.append((key, task_id, kwargs, seeds[: cfg.episodes_per_task]))
+    return rows
+
+
+def policy_factory(spec: str, task_id: str, seed: int):
+    """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | a checkpoint path)."""
+    from hifvla_ms.policies import ExpertPolicy, RandomPolicy
+
+    if spec == "expert":
+        return lambda n: ExpertPolicy(task_id, num_envs=n, seed=seed)
+    if spec == "random":
+        return lambda n: RandomPolicy(num_envs=n, seed=seed)
+    if spec.startswith(("ws://", "wss://")):
+        from hifvla_ms.evaluation.remote import RemotePolicy
+
+        return lambda n: RemotePolicy(spec, num_envs=n, task_id=task_id)
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path"
+        )
+    from hifvla_ms.policies.registry import load_policy
+
+    return lambda n: load_policy(spec, num_envs=n, task_id=task_id)
+
+
+def policy_id(spec: str) -> str:
+    return (
+        spec
+        if spec in ("expert", "random") or spec.startswith("ws")
+        else f"checkpoint:{Path(spec).resolve()}"
+    )
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Run the evaluation described by `cfg`; write DIR/results.json and friends; return the results."""
+    from hifvla_ms.data.motion import attach_motion
+    from hifvla_ms.data.writer import DatasetWriter
+    from hifvla_ms.evaluation.report import plot_success, write_report
+    from hifvla_ms.evaluation.runner import run_task
+    from hifvla_ms.evaluation.video import tile, write_mp4
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = resolve_tasks(cfg)
+    i, k = cfg.shard
+    units = [(key, idx) for key, _, _, seeds in rows for idx in range(len(seeds))][i::k]
+    total = len(units)
+    bar = tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True, file=sys.stderr)
+    per_task: dict[str, list[dict]] = {}
+    calls, motion_s, motion_calls, env_steps = [], 0.0, 0, 0
+    t0 = time.perf_counter()
+    successes = 0
+
+    def on_episode(res) -> None:
+        nonlocal successes
+        successes += res.success_once
+        bar.update(1)
+        bar.set_postfix(task=res.task.split("-")[0][:14], success=f"{successes / max(bar.n, 1):.0%}")
+
+    try:
+        for key, task_id, kwargs, seeds in rows:
+            mine = [(idx, seeds[idx]) for kk, idx in units if kk == key]
+            if not mine:
+                continue
+            run = run_task(
+                task_id,
+                mine,
+                policy_factory(cfg.policy, task_id, cfg.seed),
+                cfg.num_envs,
+                backend=cfg.backend,
+                image_size=cfg.image_size,
+                env_kwargs=kwargs,
+                video_indices={idx for idx, _ in mine if idx < cfg.video},
+                record=cfg.record,
+                warmup_calls=cfg.warmup_calls,
+                on_episode=on_episode,
+            )
+            for r in run.results:
+                r.task = key
+            per_task[key] = [r.to_dict() for r in run.results]
+            calls += run.timings.policy_call_s
+            motion_s += run.timings.motion_s
+            motion_calls += run.timings.motion_calls
+            env_steps += run.timings.env_steps
+            if run.video_frames:
+                clips = [run.video_frames[idx] for idx in sorted(run.video_frames)]
+                write_mp4(tile(clips), out / "videos" / f"{key.replace(':', '_')}.mp4")
+            if run.records:
+                writer = DatasetWriter(
+                    out / "rollouts",
+                    task_id,
+                    dict(
+                        env_id=task_id,
+                        env_kwargs=dict(
+                            obs_mode="rgb", control_mode="pd_ee_delta_pose", sim_backend="physx_cpu", **kwargs
+                        ),
+                        max_episode_steps=None,
+                    ),
+                )
+                for n, rec in enumerate(run.records):
+                    attach_motion(
+                        rec, tuple(c.split("/")[1] for c in rec.obs if c.startswith("sensor_data/")), "mpeg4"
+                    )
+                    writer.write_episode(rec, n)
+                writer.consolidate()
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    tasks, overall = aggregate(per_task)
+    n_eps = sum(len(v) for v in per_task.values())
+    results = dict(
+        schema_version=SCHEMA_VERSION,
+        config=dict(
+            command=cfg.command,
+            policy=cfg.policy,
+            policy_id=policy_id(cfg.policy),
+            suite=cfg.suite,
+            tasks=[r[0] for r in rows],
+            episodes_per_task=cfg.episodes_per_task,
+            num_envs=cfg.num_envs,
+            backend=cfg.backend,
+            seed=cfg.seed,
+            shard=f"{i}/{k}" if k > 1 else None,
+            versions=versions(),
+            git_commit=git_commit(),
+        ),
+        tasks=tasks,
+        overall=overall,
+        latency=latency_section(calls, motion_s, motion_calls, cfg.warmup_calls),
+        throughput=dict(
+            env_steps=env_steps,
+            wall_s=round(wall, 3),
+            env_steps_per_s=round(env_steps / wall, 3),
+            episodes_per_min=round(n_eps / wall * 60, 3),
+        ),
+    )
+    (out / "timings.json").write_text(
+        json.dumps(dict(policy_call_s=calls, motion_s=motion_s, motion_calls=motion_calls))
+    )
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    plot_success(results, out / "success.png")
+    write_report(results, out)
+    return results
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, k = (int(x) for x in text.split("/"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--shard must look like i/k (e.g. 0/4), got {text!r}") from exc
+    if not 0 <= i < k:
+        raise argparse.ArgumentTypeError(f"--shard i/k needs 0 <= i < k, got {text!r}")
+    return i, k
+
+
+def parse_args(argv: list[str]) -> EvalConfig:
+    parser = argparse.ArgumentParser(
+        prog="python -m hifvla_ms.eval",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--policy", default=None, help="expert | random | checkpoint path | ws://host:port")
+    parser.add_argument("--task", help="comma-separated task ids (Task-v1 or Task-v1:variant)")
+    parser.add_argument("--suite", help="tasks/<suite>.toml or a name (default: hifvla_suite)")
+    parser.add_argument(
+        "--protocol", help="eval/<protocol>.toml or a name; its [protocol] table gives defaults"
+    )
+    parser.add_argument("--episodes-per-task", type=int)
+    parser.add_argument("--num-envs", type=int)
+    parser.add_argument("--backend", choices=("auto", "cpu", "gpu"))
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--image-size", type=int)
+    parser.add_argument("--video", type=int, help="write a tiled MP4 of the first K episodes per task")
+    parser.add_argument(
+        "--record", action="store_true", default=None, help="save rollouts in the dataset format"
+    )
+    parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
+    args = parser.parse_args(argv)
+    values: dict = {}
+    if args.protocol:
+        try:
+            values.update(load_spec("eval", args.protocol).get("protocol", {}))
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    unknown = set(values) - set(EvalConfig.__dataclass_fields__)
+    if unknown:
+        parser.error(f"protocol has unknown keys {sorted(unknown)}")
+    flags = dict(
+        policy=args.policy,
+        tasks=args.task.split(",") if args.task else None,
+        suite=args.suite,
+        episodes_per_task=args.episodes_per_task,
+        num_envs=args.num_envs,
+        backend=args.backend,
+        seed=args.seed,
+        out=args.out,
+        video=args.video,
+        record=args.record,
+        shard=args.shard,
+        image_size=args.image_size,
+    )
+    values.update({k: v for k, v in flags.items() if v is not None})
+    if not values.get("policy"):
+        parser.error("give --policy expert|random|CKPT|ws://HOST:PORT")
+    cfg = EvalConfig(**values)
+    cfg.out = Path(cfg.out)
+    cfg.command = "python -m hifvla_ms.eval " + shlex.join(argv)
+    if cfg.episodes_per_task < 1 or cfg.num_envs < 1:
+        parser.error("--episodes-per-task and --num-envs must be >= 1")
+    try:
+        resolve_tasks(cfg)
+        if (
+            not cfg.policy.startswith(("expert", "random", "ws://", "wss://"))
+            and not Path(cfg.policy).exists()
+        ):
+            raise ValueError(
+                f"--policy {cfg.policy!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint"
+            )
+    except (ValueError, FileNotFoundError) as exc:
+        parser.error(str(exc))
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if argv[:1] == ["compare"]:
+            p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval compare")
+            p.add_argument("a", type=Path)
+            p.add_argument("b", type=Path)
+            p.add_argument("--out", type=Path, help="also write the comparison as JSON here")
+            a = p.parse_args(argv[1:])
+            cmp = compare_results(a.a, a.b)
+            print(f"B = {a.b} minus A = {a.a} (success once, paired on shared seeds)")
+            print(f"{'task':<34} {'n':>4} {'A':>7} {'B':>7} {'B-A':>7} {'95% CI':>18} {'McNemar p':>10}")
+            for task, r in [*cmp["tasks"].items(), ("overall", cmp["overall"])]:
+                ci = f"[{r['diff_ci95'][0]:+.3f}, {r['diff_ci95'][1]:+.3f}]"
+                print(
+                    f"{task:<34} {r['episodes']:>4} {r['success_a']:>7.3f} {r['success_b']:>7.3f} "
+                    f"{r['diff']:>+7.3f} {ci:>18} {r['mcnemar_p']:>10.4f}"
+                )
+            if a.out:
+                a.out.write_text(json.dumps(cmp, indent=2))
+            return 0
+        if argv[:1] == ["merge"]:
+            p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval merge")
+            p.add_argument("dirs", type=Path, nargs="+")
+            p.add_argument("--out", type=Path, required=True)
+            a = p.parse_args(argv[1:])
+            from hifvla_ms.evaluation.report import plot_success, write_report
+
+            merged = merge_results(a.dirs)
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "results.json").write_text(json.dumps(merged, indent=2))
+            plot_success(merged, a.out / "success.png")
+            print(
+                f"merged {len(a.dirs)} shards: {merged['overall']['episodes']} episodes -> {write_report(merged, a.out)}"
+            )
+            return 0
+    except ResultsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    cfg = parse_args(argv)
+    results = evaluate(cfg)
+    o = results["overall"]
+    print(
+        f"overall success {o['success_once']:.1%} [{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes"
+    )
+    print(f"report: {cfg.out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

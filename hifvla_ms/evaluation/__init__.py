@@ -1,0 +1,1 @@
+"""Vectorized evaluation: episode runner, statistics, reports, remote policies, shards."""

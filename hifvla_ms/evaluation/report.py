@@ -1,0 +1,110 @@
+"""Human-readable outputs beside results.json: report.md and PNG plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}%"
+
+
+def plot_success(results: dict, path: Path) -> Path:
+    """Bar chart of success_once per task with Wilson 95% CI error bars."""
+    tasks = list(results["tasks"])
+    vals = [results["tasks"][t]["success_once"] for t in tasks]
+    lo = [v - results["tasks"][t]["ci95"][0] for t, v in zip(tasks, vals, strict=True)]
+    hi = [results["tasks"][t]["ci95"][1] - v for t, v in zip(tasks, vals, strict=True)]
+    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks)), 3.6))
+    ax.bar(range(len(tasks)), vals, yerr=[lo, hi], capsize=5, color="#4C72B0")
+    ax.set_xticks(
+        range(len(tasks)), [t.replace("-v1", "") for t in tasks], rotation=20, ha="right", fontsize=8
+    )
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success (once), Wilson 95% CI")
+    ax.set_title(f"{results['config'].get('policy_id', '')}: {results['overall']['episodes']} episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_latency_sweep(sweep: list[dict], path: Path) -> Path:
+    """Policy latency (p50, with p95 as a band) against history length, one line per history kind."""
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for kind in sorted({r["kind"] for r in sweep}):
+        rows = sorted((r for r in sweep if r["kind"] == kind), key=lambda r: r["h"])
+        hs = [r["h"] for r in rows]
+        ax.plot(hs, [r["p50_ms"] for r in rows], marker="o", label=f"{kind} (p50)")
+        ax.fill_between(hs, [r["p50_ms"] for r in rows], [r["p95_ms"] for r in rows], alpha=0.2)
+    ax.set_xlabel("history length h")
+    ax.set_ylabel("latency per chunk call (ms)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(results: dict, out_dir: Path) -> Path:
+    """report.md with the task table, failures, latency, throughput and (when present) the sweep."""
+    cfg = results["config"]
+    lines = [
+        f"# Evaluation: {cfg.get('policy_id')}",
+        "",
+        f"`{cfg.get('command', '')}`",
+        "",
+        f"commit `{cfg.get('git_commit')}`, backend {cfg.get('backend')}, {cfg.get('num_envs')} envs",
+        "",
+        "| task | episodes | success once | 95% CI | success at end | mean subgoals | chain rates (>=k) | mean length |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rows = [*results["tasks"].items(), ("**overall**", results["overall"])]
+    for task, t in rows:
+        chain = " / ".join(_pct(r) for r in t["chain_rates"])
+        lines.append(
+            f"| {task} | {t['episodes']} | {_pct(t['success_once'])} | [{_pct(t['ci95'][0])}, {_pct(t['ci95'][1])}] "
+            f"| {_pct(t['success_at_end'])} | {t['mean_subgoals']:.2f} | {chain} | {t['mean_length']:.1f} |"
+        )
+    lines += ["", "## Failures", "", "| task | reason | count |", "|---|---|---|"]
+    for task, t in results["tasks"].items():
+        for reason, count in t["failures"].items():
+            lines.append(f"| {task} | {reason} | {count} |")
+    lat, thr = results["latency"], results["throughput"]
+    lines += [
+        "",
+        "## Latency and throughput",
+        "",
+        f"- policy inference per chunk call: p50 {lat['p50_ms']} ms, p95 {lat['p95_ms']} ms, p99 {lat['p99_ms']} ms "
+        f"({lat['calls']} calls after {lat['warmup_calls']} warm-up calls)",
+        f"- motion extraction per env step: {lat['motion_ms']} ms",
+        f"- {thr['env_steps_per_s']} env-steps/s, {thr['episodes_per_min']} episodes/min ({thr['wall_s']} s)",
+    ]
+    if results.get("sweep"):
+        lines += [
+            "",
+            "## History sweep",
+            "",
+            "| kind | h | p50 ms | p95 ms | ratio to h=0 | success |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in results["sweep"]:
+            succ = "-" if r.get("success") is None else _pct(r["success"])
+            lines.append(
+                f"| {r['kind']} | {r['h']} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['ratio_to_h0']:.2f}x | {succ} |"
+            )
+        lines += ["", "![latency](latency_vs_history.png)"]
+    lines += ["", "![success](success.png)", ""]
+    if (out_dir / "videos").exists():
+        lines += ["## Videos", ""] + [
+            f"- [{p.name}](videos/{p.name})" for p in sorted((out_dir / "videos").glob("*.mp4"))
+        ]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

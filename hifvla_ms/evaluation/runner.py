@@ -1,0 +1,250 @@
+"""Run a task's evaluation episodes on N parallel envs, refilling envs as episodes finish.
+
+Every episode is a unit (task, seed index) with a fixed seed from the suite, so episode i always
+starts from the same state whatever N is. An episode runs to the horizon (ManiSkill's truncation)
+ignoring termination on success, as ManiSkill's maintainers recommend, so both `success_once`
+and `success_at_end` are measured; it ends early only when the task reports an unrecoverable
+failure (e.g. a button pressed out of order) or the policy fails. When an env's episode ends, that
+env alone is reset (TorchRL `"_reset"` mask) with the next unit's seed, so N envs stay busy.
+
+Policy output is checked per env before it reaches the simulator: NaN/inf or a wrong shape ends
+that env's episode as a `policy_error` with the reason; an exception from the policy (a dead
+remote server, a timeout) ends every running episode the same way, and the evaluation goes on.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+
+from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
+from hifvla_ms.policies.base import BatchedPolicy
+from hifvla_ms.policies.history import HistorySupplier
+
+
+@dataclass
+class EpisodeResult:
+    """One evaluated episode, as stored in `results.json` `per_episode`."""
+
+    task: str
+    seed_index: int
+    seed: int
+    success_once: bool = False
+    success_at_end: bool = False
+    subgoal_steps: list[int] = field(default_factory=list)  # 1-based step of each subgoal, -1 if never
+    num_subgoals: int = 0  # subgoals done (in order, for chained tasks)
+    length: int = 0
+    reason: str = "timeout"  # success | timeout | policy_error | a task fail reason (wrong_order, ...)
+    detail: str = ""  # e.g. the policy error message
+    instruction: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TaskTimings:
+    policy_call_s: list[float] = field(default_factory=list)  # chunk queries only
+    motion_s: float = 0.0
+    motion_calls: int = 0
+    env_steps: int = 0
+    wall_s: float = 0.0
+
+
+@dataclass
+class TaskRun:
+    results: list[EpisodeResult]
+    timings: TaskTimings
+    video_frames: dict[int, list[np.ndarray]]  # seed_index -> annotated frames
+    records: list[EpisodeRecord]
+
+
+def _fail_reason_name(code: int) -> str:
+    from hifvla_ms.envs.tasks.base import FAIL_REASON_NAMES
+
+    return FAIL_REASON_NAMES.get(int(code), f"fail_{int(code)}")
+
+
+def run_task(
+    task_id: str,
+    units: list[tuple[int, int]],
+    make_policy: Callable[[int], BatchedPolicy],
+    num_envs: int,
+    backend: str = "auto",
+    image_size: int | None = None,
+    cameras: tuple[str, ...] | None = None,
+    env_kwargs: dict | None = None,
+    video_indices: set[int] | None = None,
+    record: bool = False,
+    warmup_calls: int = 3,
+    max_episode_steps: int | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
+) -> TaskRun:
+    """Evaluate `units` [(seed_index, seed)] of `task_id` with a policy built by `make_policy(n)`."""
+    from hifvla_ms.envs import make_env
+    from hifvla_ms.evaluation.video import annotate_frame
+
+    video_indices = video_indices or set()
+    n = max(1, min(num_envs, len(units)))
+    policy = make_policy(n)
+    req = policy.requirements
+    cams = tuple(cameras or req.cameras)
+    need_rgb = req.obs == "rgb" or bool(video_indices) or record
+    env = make_env(
+        task_id,
+        num_envs=n,
+        backend=backend,
+        obs="rgb" if need_rgb else "state",
+        cameras=cams,
+        image_size=image_size or req.image_size,
+        seed=0,
+        record_env_states=record,
+        max_episode_steps=max_episode_steps,
+        **(env_kwargs or {}),
+    )
+    history = HistorySupplier(req, n)
+    timings = TaskTimings()
+    queue = deque(units)
+    slots: list[EpisodeResult | None] = [None] * n
+    frames: dict[int, list[np.ndarray]] = {}
+    builders = (
+        [EpisodeBuilder(task_id, "pd_ee_delta_pose", cams, not need_rgb) for _ in range(n)] if record else []
+    )
+    records: list[EpisodeRecord] = []
+    results: list[EpisodeResult] = []
+    calls = 0
+    t_start = time.perf_counter()
+
+    def start(idx: list[int], td: TensorDict | None) -> TensorDict:
+        seeds = torch.zeros(n, dtype=torch.int64)
+        for i in idx:
+            seed_index, seed = queue.popleft()
+            slots[i] = EpisodeResult(task=task_id, seed_index=seed_index, seed=seed)
+            seeds[i] = seed
+        mask = torch.zeros(n, 1, dtype=torch.bool)
+        mask[idx] = True
+        base = td if td is not None else TensorDict({}, batch_size=[n])
+        out = env.reset(base.set("_reset", mask).set("reset_seed", seeds))
+        for i in idx:
+            slots[i].instruction = str(env.instructions[i])
+            if slots[i].seed_index in video_indices:
+                frames[slots[i].seed_index] = [annotate_frame(out["rgb", cams[0]][i].numpy(), slots[i])]
+        return out
+
+    def finish(i: int, reason: str, detail: str = "") -> None:
+        res = slots[i]
+        if reason:
+            res.reason, res.detail = reason, detail
+        elif res.success_once:
+            res.reason = "success"
+        results.append(res)
+        slots[i] = None
+        if on_episode is not None:
+            on_episode(res)
+
+    try:
+        td = start(list(range(n)), None)
+        while any(s is not None for s in slots):
+            history.update(td)
+            active = torch.tensor([s is not None for s in slots])
+            t0 = time.perf_counter()
+            try:
+                td = policy(td)
+            except Exception as exc:  # a dead server, a timeout, a broken model: end running episodes
+                for i in np.flatnonzero(active.numpy()):
+                    finish(int(i), "policy_error", f"{type(exc).__name__}: {exc}")
+                td.set("action", torch.zeros(n, *env.action_spec.shape[1:]))
+            else:
+                if policy.last_query_count:
+                    calls += 1
+                    if calls > warmup_calls:
+                        timings.policy_call_s.append(time.perf_counter() - t0)
+            action = td.get("action")
+            bad = _bad_actions(action, n, env.action_spec.shape[-1])
+            for i in np.flatnonzero((bad & active).numpy()):
+                finish(int(i), "policy_error", _describe_bad(action, int(i), env.action_spec.shape[-1]))
+            if bad.any():  # the simulator never sees a bad action
+                clean = torch.zeros(n, env.action_spec.shape[-1])
+                ok = ~bad
+                if action.shape[:2] == clean.shape:
+                    clean[ok] = action[ok].float()
+                td.set("action", clean)
+            if not any(s is not None for s in slots):
+                break
+            td_out = env.step(td)
+            timings.env_steps += int(active.sum())
+            nxt = td_out["next"]
+            info = nxt["info"]
+            ended = []
+            for i, res in enumerate(slots):
+                if res is None:
+                    continue
+                res.length += 1
+                success = bool(info["success"][i])
+                res.success_once |= success
+                if "subgoals" in info.keys():
+                    sg = info["subgoals"][i].tolist()
+                    if not res.subgoal_steps:
+                        res.subgoal_steps = [-1] * len(sg)
+                    res.subgoal_steps = [
+                        res.length if (v and s < 0) else s for v, s in zip(sg, res.subgoal_steps, strict=True)
+                    ]
+                    res.num_subgoals = int(info["num_subgoals_done"][i])
+                failed = bool(info["fail"][i]) if "fail" in info.keys() else False
+                at_horizon = bool(nxt["truncated"][i])
+                end = failed or at_horizon
+                if res.seed_index in frames:
+                    frames[res.seed_index].append(annotate_frame(nxt["rgb", cams[0]][i].numpy(), res))
+                if record:
+                    rec = builders[i].add(td_out[i], end=end)
+                    if rec is not None:
+                        records.append(rec)
+                if end:
+                    res.success_at_end = success
+                    reason = (
+                        _fail_reason_name(int(info["fail_reason"][i]))
+                        if failed and "fail_reason" in info.keys()
+                        else ""
+                    )
+                    if failed and not reason:
+                        reason = "fail"
+                    finish(i, reason if (failed and not res.success_once) else "")
+                    ended.append(i)
+            td = step_mdp(td_out)
+            refill = [i for i in range(n) if slots[i] is None and queue]
+            if refill:
+                td = start(refill, td)
+            if ended and not queue and all(s is None for s in slots):
+                break
+    finally:
+        timings.motion_s = history.motion_s
+        timings.motion_calls = history.motion_calls
+        timings.wall_s = time.perf_counter() - t_start
+        env.close()
+        close = getattr(policy, "close", None)
+        if callable(close):
+            close()
+    results.sort(key=lambda r: r.seed_index)
+    return TaskRun(results=results, timings=timings, video_frames=frames, records=records)
+
+
+def _bad_actions(action, n: int, dim: int) -> torch.Tensor:
+    """bool [n]: envs whose action is missing, of the wrong shape, or not finite."""
+    if not isinstance(action, torch.Tensor) or action.shape != (n, dim):
+        return torch.ones(n, dtype=torch.bool)
+    return ~torch.isfinite(action.float()).all(-1)
+
+
+def _describe_bad(action, i: int, dim: int) -> str:
+    if not isinstance(action, torch.Tensor):
+        return f"policy returned {type(action).__name__}, not a tensor"
+    if action.ndim != 2 or action.shape[-1] != dim:
+        return f"policy returned actions of shape {tuple(action.shape)}, expected [N, {dim}]"
+    return f"non-finite action {action[i].tolist()}"
