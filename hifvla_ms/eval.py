@@ -118,8 +118,11 @@ def policy_id(spec: str) -> str:
     )
 
 
-def evaluate(cfg: EvalConfig) -> dict:
-    """Run the evaluation described by `cfg`; write DIR/results.json and friends; return the results."""
+def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
+    """Run the evaluation described by `cfg`; write DIR/results.json and friends; return the results.
+
+    `on_episode_done(EpisodeResult)`, if given, is called as each episode finishes.
+    """
     from hifvla_ms.data.motion import attach_motion
     from hifvla_ms.data.writer import DatasetWriter
     from hifvla_ms.evaluation.report import plot_success, write_report
@@ -143,6 +146,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         successes += res.success_once
         bar.update(1)
         bar.set_postfix(task=res.task.split("-")[0][:14], success=f"{successes / max(bar.n, 1):.0%}")
+        if on_episode_done is not None:
+            on_episode_done(res)
 
     try:
         for key, task_id, kwargs, seeds in rows:

@@ -93,7 +93,15 @@ def run_task(
 
     video_indices = video_indices or set()
     n = max(1, min(num_envs, len(units)))
-    policy = make_policy(n)
+    try:
+        policy = make_policy(n)
+    except Exception as exc:  # e.g. the policy server is down: every episode of the task is a policy error
+        detail = f"{type(exc).__name__}: {exc}"
+        failed = [EpisodeResult(task=task_id, seed_index=i, seed=s, reason="policy_error", detail=detail) for i, s in units]
+        for res in failed:
+            if on_episode is not None:
+                on_episode(res)
+        return TaskRun(results=failed, timings=TaskTimings(), video_frames={}, records=[])
     req = policy.requirements
     cams = tuple(cameras or req.cameras)
     need_rgb = req.obs == "rgb" or bool(video_indices) or record

@@ -1,0 +1,161 @@
+"""The vectorized evaluator on the CPU backend: success, schema, seeds, remote policies, failures."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from hifvla_ms.envs import our_task_ids
+from hifvla_ms.eval import EvalConfig, evaluate, main, parse_args, policy_factory
+from hifvla_ms.evaluation.remote import PolicyServer
+from hifvla_ms.evaluation.results import compare_results, merge_results
+from hifvla_ms.evaluation.runner import run_task
+from hifvla_ms.policies import ExpertPolicy
+
+BUTTONS = "PressButtonsInOrder-v1"
+
+
+def _run(tmp_path, name: str, **kw) -> dict:
+    cfg = EvalConfig(out=tmp_path / name, backend="cpu", **{"num_envs": 2, **kw})
+    return evaluate(cfg)
+
+
+@pytest.fixture(scope="module")
+def expert_and_random(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    expert = _run(root, "expert", policy="expert", tasks=our_task_ids(), episodes_per_task=4)
+    random = _run(root, "random", policy="random", tasks=our_task_ids(), episodes_per_task=2)
+    return root, expert, random
+
+
+def test_expert_solves_every_task_and_random_does_not(expert_and_random):
+    _, expert, random = expert_and_random
+    for task in our_task_ids():
+        assert expert["tasks"][task]["episodes"] == 4
+        assert expert["tasks"][task]["success_once"] >= 0.95, (task, expert["tasks"][task]["failures"])
+        assert random["tasks"][task]["success_once"] == 0.0
+    assert random["overall"]["mean_subgoals"] < 0.5
+
+
+def test_results_schema(expert_and_random):
+    root, expert, _ = expert_and_random
+    on_disk = json.loads((root / "expert" / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(expert))
+    assert {"config", "tasks", "overall", "latency", "throughput", "schema_version"} <= set(on_disk)
+    assert on_disk["config"]["policy_id"] == "expert" and on_disk["config"]["versions"]["mani-skill"] == "3.0.1"
+    for t in [*on_disk["tasks"].values(), on_disk["overall"]]:
+        lo, hi = t["ci95"]
+        assert 0.0 <= lo <= t["success_once"] <= hi <= 1.0
+        assert len(t["chain_rates"]) == t["num_subgoals"]
+        assert all(a >= b for a, b in zip(t["chain_rates"], t["chain_rates"][1:]))  # at least k, decreasing
+    ep = on_disk["tasks"][BUTTONS]["per_episode"][0]
+    assert {"seed", "success_once", "success_at_end", "subgoal_steps", "length", "reason"} <= set(ep)
+    assert ep["reason"] == "success" and all(s > 0 for s in ep["subgoal_steps"])
+    assert ep["subgoal_steps"] == sorted(ep["subgoal_steps"])  # buttons latch in order
+    lat = on_disk["latency"]
+    assert lat["calls"] > 0 and lat["p50_ms"] <= lat["p95_ms"] <= lat["p99_ms"]
+    assert on_disk["throughput"]["env_steps_per_s"] > 0
+    assert (root / "expert" / "report.md").read_text().startswith("# Evaluation: expert")
+    assert (root / "expert" / "success.png").stat().st_size > 1000
+
+
+def test_compare_two_runs(expert_and_random, capsys):
+    root, _, _ = expert_and_random
+    cmp = compare_results(root / "expert", root / "random")
+    r = cmp["tasks"][BUTTONS]
+    assert r["episodes"] == 2  # shared seeds only
+    assert r["diff"] == -1.0 and r["diff_ci95"][1] <= 0 and r["only_a"] == 2
+    assert cmp["overall"]["mcnemar_p"] < 0.01  # 8 discordant pairs, all one way: p = 2 / 2**8
+    assert main(["compare", str(root / "expert"), str(root / "random")]) == 0
+    assert "McNemar" in capsys.readouterr().out
+
+
+def test_seed_invariance_across_num_envs(tmp_path):
+    one = _run(tmp_path, "n1", policy="expert", tasks=[BUTTONS], episodes_per_task=2, num_envs=1)
+    two = _run(tmp_path, "n2", policy="expert", tasks=[BUTTONS], episodes_per_task=2, num_envs=2)
+    a, b = one["tasks"][BUTTONS]["per_episode"], two["tasks"][BUTTONS]["per_episode"]
+    assert [e["seed"] for e in a] == [10000, 10001]
+    assert a == b
+
+
+def test_shards_merge_to_the_single_run(tmp_path):
+    single = _run(tmp_path, "single", policy="expert", tasks=[BUTTONS], episodes_per_task=3, num_envs=1)
+    for i in range(2):
+        _run(tmp_path, f"shard{i}", policy="expert", tasks=[BUTTONS], episodes_per_task=3, num_envs=1, shard=(i, 2))
+    merged = merge_results([tmp_path / "shard0", tmp_path / "shard1"])
+    assert merged["tasks"] == single["tasks"] and merged["overall"] == single["overall"]
+
+
+class NaNForEnvOne(ExpertPolicy):
+    def predict_chunk(self, td, env_idx):
+        out = super().predict_chunk(td, env_idx)
+        out[env_idx == 1] = float("nan")
+        return out
+
+
+def test_nan_actions_are_reported_per_env():
+    run = run_task(BUTTONS, [(0, 10000), (1, 10001)], lambda n: NaNForEnvOne(BUTTONS, n), num_envs=2, backend="cpu")
+    reasons = {r.seed_index: r for r in run.results}
+    assert reasons[0].reason == "success"
+    assert reasons[1].reason == "policy_error" and "non-finite" in reasons[1].detail
+    assert reasons[1].length == 0  # the NaN never reached the simulator
+
+
+def test_served_policy_matches_local_and_dead_server_still_reports(tmp_path):
+    server = PolicyServer(policy_factory("expert", BUTTONS, 0), port=0).start()
+    try:
+        remote = _run(tmp_path, "remote", policy=f"ws://127.0.0.1:{server.port}", tasks=[BUTTONS], episodes_per_task=2)
+    finally:
+        server.stop()
+    local = _run(tmp_path, "local", policy="expert", tasks=[BUTTONS], episodes_per_task=2)
+    strip = [{k: v for k, v in e.items()} for e in local["tasks"][BUTTONS]["per_episode"]]
+    assert remote["tasks"][BUTTONS]["per_episode"] == strip
+    assert remote["config"]["policy_id"].startswith("ws://")
+
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_server_killed_mid_evaluation_still_reports(tmp_path):
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "hifvla_ms.serve", "--policy", "expert", "--task", BUTTONS,
+                               "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert "serving" in server.stdout.readline()
+        kill = lambda res: server.kill() if server.poll() is None else None  # noqa: E731
+        cfg = EvalConfig(out=tmp_path / "dead", backend="cpu", num_envs=2, policy=f"ws://127.0.0.1:{port}",
+                         tasks=[BUTTONS], episodes_per_task=4)
+        dead = evaluate(cfg, on_episode_done=kill)  # SIGKILL the server as soon as one episode is done
+    finally:
+        server.kill()
+        server.wait()
+    eps = dead["tasks"][BUTTONS]["per_episode"]
+    assert len(eps) == 4
+    assert eps[0]["reason"] == "success"
+    errors = [e for e in eps if e["reason"] == "policy_error"]
+    assert errors and all("policy server" in e["detail"] or "reach" in e["detail"] for e in errors)
+    assert dead["tasks"][BUTTONS]["failures"]["policy_error"] == len(errors)
+    assert "policy_error" in (tmp_path / "dead" / "report.md").read_text()
+
+
+def test_bad_arguments(capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--policy", "expert", "--task", "PressButtonInOrder-v1"])
+    assert "Did you mean" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["--policy", "/no/such/ckpt", "--task", BUTTONS])
+    assert "existing checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["--policy", "expert", "--task", f"{BUTTONS}:no_such_variant"])
+    assert "no_cue" in capsys.readouterr().err
+    assert main(["compare", "/no/a", "/no/b"]) == 1
+    torch.manual_seed(0)
