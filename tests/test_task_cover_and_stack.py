@@ -67,6 +67,14 @@ def test_instruction_and_colours_follow_episode_parameters():
         assert list(base._bowl_materials[1][0].base_color) == pytest.approx(PALETTE_RGBA[ids[2]])
         seen.add((tuple(ids), cover))
     assert len(seen) > 1, "colours / cover bowl are not randomised across seeds"
+    # Restoring a recorded state brings its colours back (they are not physical state).
+    env.reset(seed=0)
+    saved, saved_ids = base.get_state_dict(), base.colour_ids.clone()
+    env.reset(seed=1)
+    assert not torch.equal(base.colour_ids, saved_ids)
+    base.set_state_dict(saved)
+    assert torch.equal(base.colour_ids, saved_ids)
+    assert list(base._cube_materials[0].base_color) == pytest.approx(PALETTE_RGBA[int(saved_ids[0, 0])])
     env.close()
 
 

@@ -35,6 +35,10 @@ How to subclass (override the hooks in the order they run, like ManiSkill tasks 
 11. ``_after_task_state_restored(env_idx)`` (optional): re-apply simulator settings that depend on
     task state but are not part of the physical state (e.g. joint drive targets of latched buttons).
 
+Helpers for subclasses: ``sample_uniform`` / ``sample_ranges`` / ``sample_permutations`` (batched
+draws from a BatchedRNG, one row per env), ``yaw_quat`` (batched yaw quaternions) and ``add_box``
+(coloured box visual + collision on an actor or articulation-link builder).
+
 All task code must be batched over envs (``physx_cuda`` runs N envs in one process); poses read in
 ``_after_control_step`` are one step stale on GPU, which is why latching lives in ``evaluate()``.
 """

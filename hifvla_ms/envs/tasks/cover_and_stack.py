@@ -274,17 +274,13 @@ class CoverAndStackEnv(SubgoalTask):
         rows = torch.arange(self.num_envs, device=self.device)
         return poses[rows, self.cover_idx], poses[rows, 1 - self.cover_idx]
 
-    def _bowl_flags(self, attr: str) -> torch.Tensor:
-        """bool[N, 2] per-bowl flag (e.g. grasped) reordered to (cover, stack)."""
-        flags = torch.stack([getattr(self, attr)(bowl) for bowl in self.bowls], dim=1)
+    def _bowl_states(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(grasped, static) bool[N, 2], columns reordered to (cover bowl, stack bowl)."""
         rows = torch.arange(self.num_envs, device=self.device)
-        return torch.stack([flags[rows, self.cover_idx], flags[rows, 1 - self.cover_idx]], dim=1)
-
-    def _is_grasped(self, actor: Actor) -> torch.Tensor:
-        return self.agent.is_grasping(actor)
-
-    def _is_static(self, actor: Actor) -> torch.Tensor:
-        return actor.is_static(lin_thresh=1e-2, ang_thresh=0.5)
+        roles = torch.stack([self.cover_idx, 1 - self.cover_idx], dim=1)  # [N, 2] bowl index per role
+        grasped = torch.stack([self.agent.is_grasping(bowl) for bowl in self.bowls], dim=1)
+        static = torch.stack([bowl.is_static(lin_thresh=1e-2, ang_thresh=0.5) for bowl in self.bowls], dim=1)
+        return grasped[rows[:, None], roles], static[rows[:, None], roles]
 
     def _covers_cube(self, bowl_pose: torch.Tensor) -> torch.Tensor:
         """bool[N]: the bowl stands rim down on the table around the (table-resting) cube."""
@@ -296,8 +292,8 @@ class CoverAndStackEnv(SubgoalTask):
 
     def _subgoal_conditions(self) -> torch.Tensor:
         cover, stack = self._bowl_roles()
-        grasped = self._bowl_flags("_is_grasped")
-        static = self._bowl_flags("_is_static")
+        grasped, static = self._bowl_states()
+        self._grasped_now = grasped  # reused by _evaluate_extras (runs after this in evaluate)
         covered = self._covers_cube(cover) & static[:, 0] & ~grasped[:, 0]
         offset = stack[:, :3] - cover[:, :3]
         stacked = (
@@ -321,7 +317,7 @@ class CoverAndStackEnv(SubgoalTask):
         return torch.where(lowest < self.OFF_TABLE_Z_M, int(FailReason.OBJECT_OFF_TABLE), reason)
 
     def _evaluate_extras(self) -> dict[str, torch.Tensor]:
-        grasped = self._bowl_flags("_is_grasped")
+        grasped = self._grasped_now
         return dict(is_cover_bowl_grasped=grasped[:, 0], is_stack_bowl_grasped=grasped[:, 1])
 
     # ------------------------------------------------------------------ observations
