@@ -26,7 +26,7 @@ from tqdm import tqdm
 from hifvla_ms.data.episode import EpisodeBuilder
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
 from hifvla_ms.data.writer import DatasetWriter
-from hifvla_ms.specs import load_spec
+from hifvla_ms.specs import merge_spec_and_flags
 
 CONTROL_MODE = "pd_ee_delta_pose"
 
@@ -294,18 +294,8 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     parser.add_argument("--policy", choices=("expert", "random"))
     parser.add_argument("--expert-noise", type=float)
     args = parser.parse_args(argv)
-    values: dict = {}
-    if args.recipe:
-        try:
-            values.update(load_spec("collectors", args.recipe).get("collect", {}))
-        except (FileNotFoundError, ValueError) as exc:
-            parser.error(str(exc))
-    elif not args.task:
+    if not args.recipe and not args.task:
         parser.error("give --task T[,T...] or --recipe NAME (e.g. --recipe default)")
-    known = set(CollectConfig.__dataclass_fields__)
-    unknown = set(values) - known
-    if unknown:
-        parser.error(f"recipe has unknown keys {sorted(unknown)}; known: {sorted(known)}")
     flags = dict(
         tasks=args.task.split(",") if args.task else None,
         num_episodes=args.num_episodes,
@@ -321,7 +311,8 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
         policy=args.policy,
         expert_noise=args.expert_noise,
     )
-    values.update({k: v for k, v in flags.items() if v is not None})
+    values = merge_spec_and_flags(parser, "collectors", args.recipe, "collect",
+                                  set(CollectConfig.__dataclass_fields__), flags)
     values["resume"] = args.resume
     cfg = CollectConfig(**values)
     cfg.out = Path(cfg.out)

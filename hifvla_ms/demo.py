@@ -3,6 +3,8 @@
 1. Collect the default recipe (`collectors/default.toml`: 3 expert episodes of each of the four
    tasks, 2 CPU envs, 128 px, base + hand cameras, MPEG-4 motion vectors) into `outputs/demo/data`.
 2. Validate the dataset and print where it went.
+3. Evaluate the scripted expert on the default suite (2 episodes per task row, fixed suite seeds,
+   one tiled MP4 per task) into `outputs/demo/eval`, and print the path of `report.md`.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 
 from hifvla_ms.collect import CollectConfig, collect, format_summary
 from hifvla_ms.data import validate_dataset
+from hifvla_ms.eval import EvalConfig, evaluate
 from hifvla_ms.specs import load_spec
 
 
@@ -33,7 +36,16 @@ def main(argv: list[str] | None = None) -> int:
     problems, _ = validate_dataset(data_dir)
     print(f"[demo] dataset: {data_dir}/ ({'valid' if not problems else f'{len(problems)} problems'}); "
           f"inspect it with `python -m hifvla_ms.data inspect {data_dir}`")
-    return 0 if not problems else 1
+    if problems:
+        return 1
+    eval_dir = args.out / "eval"
+    results = evaluate(EvalConfig(policy="expert", episodes_per_task=2, num_envs=cfg.num_envs, backend=cfg.backend,
+                                  out=eval_dir, video=1, image_size=cfg.image_size,
+                                  command="hifvla_ms.demo (expert on the default suite)"))
+    o = results["overall"]
+    print(f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
+          f"report: {eval_dir / 'report.md'}")
+    return 0
 
 
 if __name__ == "__main__":

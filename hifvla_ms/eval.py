@@ -34,7 +34,7 @@ from hifvla_ms.evaluation.results import (
     merge_results,
     versions,
 )
-from hifvla_ms.specs import load_spec
+from hifvla_ms.specs import load_spec, merge_spec_and_flags
 
 
 @dataclass
@@ -90,24 +90,15 @@ def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
 
 def policy_factory(spec: str, task_id: str, seed: int):
     """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | a checkpoint path)."""
-    from hifvla_ms.policies import ExpertPolicy, RandomPolicy
+    from hifvla_ms.evaluation.remote import RemotePolicy
+    from hifvla_ms.policies.registry import load_policy, register_policy_scheme
 
-    if spec == "expert":
-        return lambda n: ExpertPolicy(task_id, num_envs=n, seed=seed)
-    if spec == "random":
-        return lambda n: RandomPolicy(num_envs=n, seed=seed)
-    if spec.startswith(("ws://", "wss://")):
-        from hifvla_ms.evaluation.remote import RemotePolicy
-
-        return lambda n: RemotePolicy(spec, num_envs=n, task_id=task_id)
-    path = Path(spec)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path"
-        )
-    from hifvla_ms.policies.registry import load_policy
-
-    return lambda n: load_policy(spec, num_envs=n, task_id=task_id)
+    for scheme in ("ws", "wss"):
+        register_policy_scheme(scheme, lambda url, num_envs, task_id=None, **kw: RemotePolicy(url, num_envs, task_id))
+    if "://" not in spec and spec not in ("expert", "random") and not Path(spec).exists():
+        raise FileNotFoundError(f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path")
+    kwargs = {"seed": seed} if spec in ("expert", "random") else {}
+    return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
 def policy_id(spec: str) -> str:
@@ -269,15 +260,6 @@ def parse_args(argv: list[str]) -> EvalConfig:
     )
     parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
     args = parser.parse_args(argv)
-    values: dict = {}
-    if args.protocol:
-        try:
-            values.update(load_spec("eval", args.protocol).get("protocol", {}))
-        except (FileNotFoundError, ValueError) as exc:
-            parser.error(str(exc))
-    unknown = set(values) - set(EvalConfig.__dataclass_fields__)
-    if unknown:
-        parser.error(f"protocol has unknown keys {sorted(unknown)}")
     flags = dict(
         policy=args.policy,
         tasks=args.task.split(",") if args.task else None,
@@ -292,7 +274,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
         shard=args.shard,
         image_size=args.image_size,
     )
-    values.update({k: v for k, v in flags.items() if v is not None})
+    values = merge_spec_and_flags(parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags)
     if not values.get("policy"):
         parser.error("give --policy expert|random|CKPT|ws://HOST:PORT")
     cfg = EvalConfig(**values)

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from hifvla_ms.evaluation.remote import DEFAULT_MAX_MESSAGE_BYTES, PolicyServer
@@ -33,11 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"serving {server.metadata['policy_id']} on ws://{args.host}:{args.port} (Ctrl-C to stop)", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
+    def ready() -> None:
+        print(f"serving {server.metadata['policy_id']} on ws://{args.host}:{server.port} (Ctrl-C to stop)", flush=True)
+
+    with contextlib.suppress(KeyboardInterrupt):
+        server.serve_forever(on_ready=ready)
     return 0
 
 

@@ -49,3 +49,19 @@ def load_spec(kind: str, name: str) -> dict:
             raise ValueError(f"{path} is not valid TOML: {exc}") from exc
     doc["_path"] = str(path)
     return doc
+
+
+def merge_spec_and_flags(parser, kind: str, name: str | None, table: str, fields: set[str], flags: dict) -> dict:
+    """Values for a CLI config: the spec's `[table]` (when `name` is given) overlaid by the flags that
+    were set (not None). Unknown spec keys and unreadable specs are argparse errors naming the fix."""
+    values: dict = {}
+    if name:
+        try:
+            values.update(load_spec(kind, name).get(table, {}))
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    unknown = set(values) - fields
+    if unknown:
+        parser.error(f"{kind} spec {name!r} has unknown keys {sorted(unknown)}; known: {sorted(fields)}")
+    values.update({k: v for k, v in flags.items() if v is not None})
+    return values

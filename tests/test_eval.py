@@ -52,7 +52,7 @@ def test_results_schema(expert_and_random):
         lo, hi = t["ci95"]
         assert 0.0 <= lo <= t["success_once"] <= hi <= 1.0
         assert len(t["chain_rates"]) == t["num_subgoals"]
-        assert all(a >= b for a, b in zip(t["chain_rates"], t["chain_rates"][1:]))  # at least k, decreasing
+        assert all(a >= b for a, b in zip(t["chain_rates"], t["chain_rates"][1:], strict=False))  # at least k, decreasing
     ep = on_disk["tasks"][BUTTONS]["per_episode"][0]
     assert {"seed", "success_once", "success_at_end", "subgoal_steps", "length", "reason"} <= set(ep)
     assert ep["reason"] == "success" and all(s > 0 for s in ep["subgoal_steps"])

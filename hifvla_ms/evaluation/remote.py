@@ -206,11 +206,15 @@ class PolicyServer:
         return {"actions": actions.cpu().numpy().astype(np.float32),
                 "server_timing": {"infer_ms": (time.perf_counter() - t0) * 1000}}
 
-    def serve_forever(self) -> None:
+    def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
+        """Serve until interrupted; `on_ready()` runs once the socket listens (clients may connect)."""
         from websockets.sync.server import serve
 
         with serve(self._handle, self.host, self.port, max_size=self.max_message_bytes, compression=None) as server:
             self._server = server
+            self.port = server.socket.getsockname()[1]
+            if on_ready is not None:
+                on_ready()
             server.serve_forever()
 
     def start(self) -> PolicyServer:

@@ -197,7 +197,7 @@ def run_task(
                 res.length += 1
                 success = bool(info["success"][i])
                 res.success_once |= success
-                if "subgoals" in info.keys():
+                if "subgoals" in info:
                     sg = info["subgoals"][i].tolist()
                     if not res.subgoal_steps:
                         res.subgoal_steps = [-1] * len(sg)
@@ -205,7 +205,7 @@ def run_task(
                         res.length if (v and s < 0) else s for v, s in zip(sg, res.subgoal_steps, strict=True)
                     ]
                     res.num_subgoals = int(info["num_subgoals_done"][i])
-                failed = bool(info["fail"][i]) if "fail" in info.keys() else False
+                failed = bool(info["fail"][i]) if "fail" in info else False
                 at_horizon = bool(nxt["truncated"][i])
                 end = failed or at_horizon
                 if res.seed_index in frames:
@@ -218,7 +218,7 @@ def run_task(
                     res.success_at_end = success
                     reason = (
                         _fail_reason_name(int(info["fail_reason"][i]))
-                        if failed and "fail_reason" in info.keys()
+                        if failed and "fail_reason" in info
                         else ""
                     )
                     if failed and not reason:
