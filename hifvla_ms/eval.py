@@ -54,6 +54,9 @@ class EvalConfig:
     shard: tuple[int, int] = (0, 1)
     image_size: int | None = None
     warmup_calls: int = 3
+    history_sweep: list[int] = field(default_factory=list)
+    history_kinds: list[str] = field(default_factory=lambda: ["motion", "frames"])
+    sweep_episodes: int = 2
     command: str = ""
 
 
@@ -217,6 +220,13 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             episodes_per_min=round(n_eps / wall * 60, 3),
         ),
     )
+    if cfg.history_sweep:
+        from hifvla_ms.evaluation.report import plot_latency_sweep
+        from hifvla_ms.evaluation.sweep import run_sweep
+
+        results["sweep"] = run_sweep(cfg.policy, cfg.history_kinds, cfg.history_sweep, rows[0], cfg.sweep_episodes,
+                                     cfg.num_envs, cfg.backend, cfg.warmup_calls)
+        plot_latency_sweep(results["sweep"], out / "latency_vs_history.png")
     (out / "timings.json").write_text(
         json.dumps(dict(policy_call_s=calls, motion_s=motion_s, motion_calls=motion_calls))
     )
@@ -259,6 +269,9 @@ def parse_args(argv: list[str]) -> EvalConfig:
         "--record", action="store_true", default=None, help="save rollouts in the dataset format"
     )
     parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
+    parser.add_argument("--history-sweep", help="e.g. 0,1,2,4,8: latency against history length (checkpoints)")
+    parser.add_argument("--history-kind", help="motion,frames (default both)")
+    parser.add_argument("--sweep-episodes", type=int, help="episodes of the first task per sweep row (default 2)")
     args = parser.parse_args(argv)
     flags = dict(
         policy=args.policy,
@@ -273,6 +286,9 @@ def parse_args(argv: list[str]) -> EvalConfig:
         record=args.record,
         shard=args.shard,
         image_size=args.image_size,
+        history_sweep=[int(h) for h in args.history_sweep.split(",")] if args.history_sweep else None,
+        history_kinds=args.history_kind.split(",") if args.history_kind else None,
+        sweep_episodes=args.sweep_episodes,
     )
     values = merge_spec_and_flags(parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags)
     if not values.get("policy"):
@@ -282,6 +298,8 @@ def parse_args(argv: list[str]) -> EvalConfig:
     cfg.command = "python -m hifvla_ms.eval " + shlex.join(argv)
     if cfg.episodes_per_task < 1 or cfg.num_envs < 1:
         parser.error("--episodes-per-task and --num-envs must be >= 1")
+    if cfg.history_sweep and (cfg.policy in ("expert", "random") or "://" in cfg.policy):
+        parser.error("--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT")
     try:
         resolve_tasks(cfg)
         if (

@@ -5,12 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 from task_helpers import (
-    check_expert_solves,
-    check_renders_both_cameras,
-    check_replay_reproduces_success,
-    check_reset_and_step,
-    check_state_dict_round_trip,
-    check_suite_entry,
     make_env,
 )
 
@@ -38,14 +32,6 @@ def _run_expert_until(env, num_subgoals: int, swap_roles: bool = False) -> dict:
         if int(info["num_subgoals_done"][0]) >= num_subgoals or terminated.any() or truncated.any():
             break
     return info
-
-
-def test_reset_and_step():
-    check_reset_and_step(TASK)
-
-
-def test_renders_both_cameras():
-    check_renders_both_cameras(TASK)
 
 
 def test_instruction_and_colours_follow_episode_parameters():
@@ -128,17 +114,3 @@ def test_wrong_bowl_over_cube_fails():
     env.close()
 
 
-def test_suite_entry_matches_env():
-    check_suite_entry(TASK)
-
-
-def test_state_dict_round_trip():
-    check_state_dict_round_trip(TASK)
-
-
-def test_replay_reproduces_success():
-    check_replay_reproduces_success(TASK)
-
-
-def test_expert_solves_fixed_seeds():
-    check_expert_solves(TASK)

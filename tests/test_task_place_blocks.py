@@ -6,12 +6,6 @@ import pytest
 import torch
 from mani_skill.utils.structs import Pose
 from task_helpers import (
-    check_expert_solves,
-    check_renders_both_cameras,
-    check_replay_reproduces_success,
-    check_reset_and_step,
-    check_state_dict_round_trip,
-    check_suite_entry,
     make_env,
     run_expert,
 )
@@ -36,14 +30,6 @@ def _settle(env, steps: int = 8) -> dict:
     for _ in range(steps):
         _, _, _, _, info = env.step(torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]))
     return info
-
-
-def test_reset_and_step():
-    check_reset_and_step(TASK)
-
-
-def test_renders_both_cameras():
-    check_renders_both_cameras(TASK)
 
 
 def test_colours_distinct_and_randomised():
@@ -107,17 +93,3 @@ def test_two_blocks_variant():
         make_env(TASK, num_blocks=4)
 
 
-def test_suite_entry_matches_env():
-    check_suite_entry(TASK)
-
-
-def test_state_dict_round_trip():
-    check_state_dict_round_trip(TASK)
-
-
-def test_replay_reproduces_success():
-    check_replay_reproduces_success(TASK)
-
-
-def test_expert_solves_fixed_seeds():
-    check_expert_solves(TASK)

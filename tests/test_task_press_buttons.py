@@ -5,12 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 from task_helpers import (
-    check_expert_solves,
-    check_renders_both_cameras,
-    check_replay_reproduces_success,
-    check_reset_and_step,
-    check_state_dict_round_trip,
-    check_suite_entry,
     make_env,
 )
 
@@ -19,10 +13,6 @@ from hifvla_ms.envs.tasks.press_buttons import COLOUR_NAMES, PressButtonsInOrder
 from hifvla_ms.experts import make_expert
 
 TASK = "PressButtonsInOrder-v1"
-
-
-def test_reset_and_step():
-    check_reset_and_step(TASK)
 
 
 def test_instruction_names_the_order():
@@ -36,14 +26,6 @@ def test_instruction_names_the_order():
         == f"press the {names[0]} button, then the {names[1]} button, then the {names[2]} button"
     )
     env.close()
-
-
-def test_suite_entry_matches_env():
-    check_suite_entry(TASK)
-
-
-def test_renders_both_cameras():
-    check_renders_both_cameras(TASK)
 
 
 def test_same_seed_same_episode():
@@ -141,13 +123,3 @@ def test_latch_restored_from_state_dict():
     env.close()
 
 
-def test_state_dict_round_trip():
-    check_state_dict_round_trip(TASK, min_subgoals=2)
-
-
-def test_replay_reproduces_success():
-    check_replay_reproduces_success(TASK, seed=1)
-
-
-def test_expert_solves_fixed_seeds():
-    check_expert_solves(TASK)

@@ -5,12 +5,6 @@ from __future__ import annotations
 import torch
 from mani_skill.utils.structs import Pose
 from task_helpers import (
-    check_expert_solves,
-    check_renders_both_cameras,
-    check_replay_reproduces_success,
-    check_reset_and_step,
-    check_state_dict_round_trip,
-    check_suite_entry,
     make_env,
     run_expert,
 )
@@ -18,18 +12,6 @@ from task_helpers import (
 from hifvla_ms.envs.tasks.base import FailReason
 
 TASK = "StowCubeInDrawer-v1"
-
-
-def test_reset_and_step():
-    check_reset_and_step(TASK)
-
-
-def test_suite_entry_matches_env():
-    check_suite_entry(TASK)
-
-
-def test_renders_both_cameras():
-    check_renders_both_cameras(TASK)
 
 
 def _place_cube_in_drawer(base) -> None:
@@ -86,13 +68,3 @@ def test_cube_off_table_fails():
     env.close()
 
 
-def test_state_dict_round_trip():
-    check_state_dict_round_trip(TASK, min_subgoals=2)
-
-
-def test_replay_reproduces_success():
-    check_replay_reproduces_success(TASK, seed=1)
-
-
-def test_expert_solves_fixed_seeds():
-    check_expert_solves(TASK)

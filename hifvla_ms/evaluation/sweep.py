@@ -1,0 +1,76 @@
+"""Latency against history length: the project's version of HiF-VLA's latency table.
+
+For each (history kind, h) the checkpoint's architecture is rebuilt with that history (`hif` with
+h motion grids for kind "motion", `framestack` with h past frames for kind "frames", `markov` at
+h = 0) and driven through real evaluation episodes, so inference runs on real observations and
+the history is supplied exactly as in evaluation (streaming codec motion, or a frame window).
+Rows whose configuration equals the checkpoint's use its trained weights and report success;
+the others use freshly initialised weights of the same size (latency does not depend on the
+weights), and their success is reported as null rather than as a meaningless figure.
+
+Latency is per batched chunk call over the run's N envs (`p50_ms`, `p95_ms`), after warm-up.
+`motion_ms` is the streaming motion extraction per env step, counted separately; `ratio_to_h0`
+compares inference alone, `ratio_with_motion` adds the motion extracted between two queries
+(chunk steps) to both sides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from hifvla_ms.evaluation.stats import percentiles_ms
+
+
+def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
+    """[(kind, h, model, trained)] for the sweep, built from the checkpoint's config."""
+    from hifvla_ms.policies.checkpoint import load_checkpoint
+    from hifvla_ms.policies.models.modeling_hif import HifPolicyModel
+
+    trained = load_checkpoint(checkpoint)
+    base = trained.config
+    rows = []
+    for kind in kinds:
+        if kind not in ("motion", "frames"):
+            raise ValueError(f"--history-kind must be motion and/or frames, got {kind!r}")
+        for h in lengths:
+            model_kind = "markov" if h == 0 else ("hif" if kind == "motion" else "framestack")
+            cfg = dataclasses.replace(base, model=model_kind, history=h if h else base.history,
+                                      history_at_input=base.history_at_input and model_kind == "hif")
+            same = cfg == base
+            if same:
+                model = trained
+            else:
+                torch.manual_seed(0)
+                model = HifPolicyModel(cfg, trained.stats).eval()
+            rows.append((kind, h, model, same))
+    return rows
+
+
+def run_sweep(checkpoint: str, kinds: list[str], lengths: list[int], task_row: tuple, episodes: int,
+              num_envs: int, backend: str, warmup_calls: int) -> list[dict]:
+    """Evaluate every history variant on `episodes` episodes of one task row; return the sweep rows."""
+    from hifvla_ms.evaluation.runner import run_task
+    from hifvla_ms.policies.checkpoint import CheckpointPolicy
+
+    key, task_id, kwargs, seeds = task_row
+    units = list(enumerate(seeds[:episodes]))
+    rows = []
+    for kind, h, model, trained in history_variants(checkpoint, kinds, lengths):
+        run = run_task(task_id, units, lambda n, m=model, k=kind, hh=h: CheckpointPolicy(m, n, policy_id=f"{k}:h{hh}"),
+                       num_envs, backend=backend, env_kwargs=kwargs, warmup_calls=warmup_calls)
+        lat = percentiles_ms(run.timings.policy_call_s)
+        motion_ms = run.timings.motion_s / run.timings.motion_calls * 1000 if run.timings.motion_calls else 0.0
+        success = sum(r.success_once for r in run.results) / len(run.results) if trained else None
+        rows.append(dict(kind=kind, h=h, model=model.config.model, trained=trained, task=key, episodes=len(units),
+                         p50_ms=lat["p50_ms"], p95_ms=lat["p95_ms"], calls=lat["calls"],
+                         motion_ms=round(motion_ms, 4), chunk=model.config.chunk, success=success))
+    for kind in kinds:
+        mine = [r for r in rows if r["kind"] == kind]
+        h0 = next((r for r in mine if r["h"] == 0), mine[0])
+        for r in mine:
+            r["ratio_to_h0"] = round(r["p50_ms"] / h0["p50_ms"], 4)
+            per_query = r["p50_ms"] + r["chunk"] * r["motion_ms"]
+            r["ratio_with_motion"] = round(per_query / (h0["p50_ms"] + h0["chunk"] * h0["motion_ms"]), 4)
+    return rows
