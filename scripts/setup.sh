@@ -44,6 +44,12 @@ elif command -v dpkg >/dev/null 2>&1; then
     fi
 fi
 
+# headless Chromium for the viewer's browser tests and screenshots (`playwright install` cannot download here)
+if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+    say "installing chromium (viewer tests)"
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
+fi
+
 # --- 2. virtual environment with the package (editable) and the test extra ---
 PY="${PYTHON:-python3}"
 [ -x "$VENV/bin/python" ] || { say "creating $VENV"; "$PY" -m venv "$VENV"; }
