@@ -5,6 +5,7 @@
 2. Validate the dataset and print where it went.
 3. Evaluate the scripted expert on the default suite (2 episodes per task row, fixed suite seeds,
    one tiled MP4 per task) into `outputs/demo/eval`, and print the path of `report.md`.
+4. Print the command that opens the viewer on the demo dataset.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     o = results["overall"]
     print(f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
           f"report: {eval_dir / 'report.md'}")
+    print(f"[demo] open the viewer on the demo dataset: python -m hifvla_ms.view {data_dir} --port 8080 "
+          "(then browse to http://127.0.0.1:8080)")
     return 0
 
 

@@ -5,3 +5,4 @@ from hifvla_ms.policies.expert import ExpertPolicy
 from hifvla_ms.policies.random import RandomPolicy
 
 __all__ = ["BatchedPolicy", "ExpertPolicy", "PolicyRequirements", "RandomPolicy", "episode_starts"]
+from hifvla_ms.policies.registry import load_policy as load_policy  # re-export; checkpoints load lazily

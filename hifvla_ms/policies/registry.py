@@ -1,0 +1,57 @@
+"""`load_policy(spec, num_envs, task_id)`: one string names any policy the collector or evaluator runs.
+
+"expert"                 the scripted expert of `task_id` (kwargs: noise_std, seed, device)
+"random"                 uniform random actions (kwargs: seed)
+<path>                   a checkpoint folder, a training run folder (uses RUN/ckpt) or a file in one
+<scheme>://...           a scheme registered with `register_policy_scheme` (e.g. "ws" for a remote
+                         policy server, which the evaluator registers)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from hifvla_ms.policies.base import BatchedPolicy
+
+PolicyFactory = Callable[..., BatchedPolicy]
+_SCHEMES: dict[str, PolicyFactory] = {}
+
+
+def register_policy_scheme(scheme: str, factory: PolicyFactory) -> None:
+    """Make `load_policy("<scheme>://...")` call `factory(spec, num_envs=..., task_id=..., **kw)`."""
+    _SCHEMES[scheme] = factory
+
+
+def load_policy(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
+    """The `BatchedPolicy` named by `spec` for `num_envs` envs (see the module docstring)."""
+    spec = str(spec)
+    if "://" in spec:
+        scheme = spec.split("://", 1)[0]
+        if scheme not in _SCHEMES:
+            raise ValueError(
+                f"no policy handler for {scheme}:// URLs ({spec!r}); remote policies are served by the "
+                "evaluator, which registers one with hifvla_ms.policies.registry.register_policy_scheme"
+            )
+        return _SCHEMES[scheme](spec, num_envs=num_envs, task_id=task_id, **kw)
+    if spec == "expert":
+        if task_id is None:
+            raise ValueError("load_policy('expert') needs task_id (the expert is per task)")
+        from hifvla_ms.policies.expert import ExpertPolicy
+
+        return ExpertPolicy(task_id, num_envs=num_envs, **kw)
+    if spec == "random":
+        from hifvla_ms.policies.random import RandomPolicy
+
+        return RandomPolicy(num_envs=num_envs, **kw)
+    if Path(spec).exists():
+        from hifvla_ms.policies.checkpoint import CheckpointPolicy
+
+        return CheckpointPolicy.from_checkpoint(spec, num_envs=num_envs, **kw)
+    raise ValueError(
+        f"unknown policy {spec!r}: use 'expert', 'random', a checkpoint folder or file, "
+        f"or a URL with a registered scheme ({sorted(_SCHEMES) or 'none registered'})"
+    )
+
+
+__all__ = ["load_policy", "register_policy_scheme"]
