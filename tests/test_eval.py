@@ -159,3 +159,32 @@ def test_bad_arguments(capsys):
     assert "no_cue" in capsys.readouterr().err
     assert main(["compare", "/no/a", "/no/b"]) == 1
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """An untrained but deterministic hif checkpoint (64 px, 2-step motion history)."""
+    from hifvla_ms.policies.checkpoint import save_checkpoint
+    from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats
+    from hifvla_ms.policies.models.vocab import build_vocab
+
+    vocab = build_vocab(["press the red button, then the green button, then the blue button"])
+    cfg = HifConfig(model="hif", image_size=64, motion_grid=4, history=2, chunk=4, vocab_size=len(vocab))
+    torch.manual_seed(0)
+    model = HifPolicyModel(cfg, NormStats(vocab=vocab))
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "ckpt", model)
+
+
+def test_served_checkpoint_matches_local_checkpoint(tiny_checkpoint):
+    units = [(0, 10000), (1, 10001), (2, 10002)]
+    local = run_task(BUTTONS, units, policy_factory(str(tiny_checkpoint), BUTTONS, 0), num_envs=2,
+                     backend="cpu", max_episode_steps=24)
+    server = PolicyServer(policy_factory(str(tiny_checkpoint), BUTTONS, 0), port=0).start()
+    try:
+        remote = run_task(BUTTONS, units, policy_factory(f"ws://127.0.0.1:{server.port}", BUTTONS, 0), num_envs=2,
+                          backend="cpu", max_episode_steps=24)
+    finally:
+        server.stop()
+    assert [r.to_dict() for r in remote.results] == [r.to_dict() for r in local.results]
+    assert all(r.length == 24 and r.reason == "timeout" for r in local.results)
+    assert local.timings.motion_calls > 0  # the checkpoint asked for motion history and got it

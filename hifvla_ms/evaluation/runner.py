@@ -226,7 +226,7 @@ def run_task(
                     finish(i, reason if (failed and not res.success_once) else "")
                     ended.append(i)
             td = step_mdp(td_out)
-            refill = [i for i in range(n) if slots[i] is None and queue]
+            refill = [i for i in range(n) if slots[i] is None][: len(queue)]
             if refill:
                 td = start(refill, td)
             if ended and not queue and all(s is None for s in slots):
