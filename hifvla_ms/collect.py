@@ -26,7 +26,7 @@ from tqdm import tqdm
 from hifvla_ms.data.episode import EpisodeBuilder
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
 from hifvla_ms.data.writer import DatasetWriter
-from hifvla_ms.specs import merge_spec_and_flags
+from hifvla_ms.specs import merge_spec_and_flags, resolve_task_key, task_file_stem
 
 CONTROL_MODE = "pd_ee_delta_pose"
 
@@ -53,10 +53,8 @@ class CollectConfig:
     frames_per_env_per_batch: int = 16
 
     def validate(self) -> None:
-        from hifvla_ms.envs.registry import check_task_id
-
         for t in self.tasks:
-            check_task_id(t)
+            resolve_task_key(t)  # unknown ids and variants are errors naming the known ones
         if self.num_episodes < 1 or self.num_envs < 1:
             raise ValueError("--num-episodes and --num-envs must be >= 1")
         if self.motion not in MOTION_METHODS:
@@ -96,7 +94,13 @@ def _make_policy(cfg: CollectConfig, task_id: str, num_envs: int, device: torch.
     return RandomPolicy(num_envs=num_envs, seed=cfg.seed)
 
 
-def env_info(cfg: CollectConfig, task_id: str, max_episode_steps: int | None, sim_backend: str) -> dict:
+def env_info(
+    cfg: CollectConfig,
+    task_id: str,
+    max_episode_steps: int | None,
+    sim_backend: str,
+    task_kwargs: dict | None = None,
+) -> dict:
     """RecordEpisode's `env_info`: what `gym.make` needs to rebuild the env for replay."""
     return dict(
         env_id=task_id,
@@ -106,20 +110,24 @@ def env_info(cfg: CollectConfig, task_id: str, max_episode_steps: int | None, si
             sim_backend=sim_backend,
             render_mode="rgb_array",
             sensor_configs=dict(width=cfg.image_size, height=cfg.image_size),
+            **(task_kwargs or {}),
         ),
         max_episode_steps=max_episode_steps,
     )
 
 
-def collect_task(cfg: CollectConfig, task_id: str) -> dict:
-    """Collect `cfg.num_episodes` kept episodes of `task_id` into `cfg.out`; return its summary."""
+def collect_task(cfg: CollectConfig, task_key: str) -> dict:
+    """Collect `cfg.num_episodes` kept episodes of `task_key` (`Task-v1` or `Task-v1:variant`) into
+    `cfg.out/<stem>.h5`; return its summary."""
     from torchrl.collectors import Collector
 
     from hifvla_ms.envs import make_env
 
     out = Path(cfg.out)
-    h5_path = out / f"{task_id}.h5"
-    shard_dir = out / ".shards" / task_id
+    task_id, task_kwargs = resolve_task_key(task_key)
+    stem = task_file_stem(task_key)
+    h5_path = out / f"{stem}.h5"
+    shard_dir = out / ".shards" / stem
     if not cfg.resume and (h5_path.exists() or any(shard_dir.glob("seed_*.h5"))):
         raise FileExistsError(
             f"{out} already holds episodes of {task_id}; pass --resume to continue that dataset, "
@@ -135,12 +143,20 @@ def collect_task(cfg: CollectConfig, task_id: str) -> dict:
         control_mode=CONTROL_MODE,
         seed=cfg.seed,
         record_env_states=True,
+        **task_kwargs,
     )
     writer = DatasetWriter(
         out,
         task_id,
-        env_info(cfg, task_id, env.max_episode_steps, "physx_cuda" if env.backend == "gpu" else "physx_cpu"),
+        env_info(
+            cfg,
+            task_id,
+            env.max_episode_steps,
+            "physx_cuda" if env.backend == "gpu" else "physx_cpu",
+            task_kwargs,
+        ),
         meta=dict(collect_config={k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}),
+        name=stem,
     )
     if cfg.resume:
         writer.consolidate()  # absorb episodes a killed run left in shards
@@ -220,7 +236,7 @@ def collect_task(cfg: CollectConfig, task_id: str) -> dict:
             file=sys.stderr,
         )
     return dict(
-        task=task_id,
+        task=task_key,
         episodes=total,
         requested=cfg.num_episodes,
         attempts=new_attempts,
@@ -230,7 +246,7 @@ def collect_task(cfg: CollectConfig, task_id: str) -> dict:
         env_steps_per_s=round(env_steps / wall, 2) if wall else None,
         episodes_per_min=round(new_attempts / wall * 60, 2) if wall else None,
         motion_s=round(motion_s, 3),
-        path=str(out / f"{task_id}.h5"),
+        path=str(h5_path),
     )
 
 
@@ -311,8 +327,9 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
         policy=args.policy,
         expert_noise=args.expert_noise,
     )
-    values = merge_spec_and_flags(parser, "collectors", args.recipe, "collect",
-                                  set(CollectConfig.__dataclass_fields__), flags)
+    values = merge_spec_and_flags(
+        parser, "collectors", args.recipe, "collect", set(CollectConfig.__dataclass_fields__), flags
+    )
     values["resume"] = args.resume
     cfg = CollectConfig(**values)
     cfg.out = Path(cfg.out)

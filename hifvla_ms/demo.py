@@ -21,7 +21,9 @@ from hifvla_ms.specs import load_spec
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--episodes", type=int, default=None, help="override the recipe's episodes per task")
     args = parser.parse_args(argv)
@@ -35,19 +37,34 @@ def main(argv: list[str] | None = None) -> int:
     summary = collect(cfg)
     print(format_summary(summary))
     problems, _ = validate_dataset(data_dir)
-    print(f"[demo] dataset: {data_dir}/ ({'valid' if not problems else f'{len(problems)} problems'}); "
-          f"inspect it with `python -m hifvla_ms.data inspect {data_dir}`")
+    print(
+        f"[demo] dataset: {data_dir}/ ({'valid' if not problems else f'{len(problems)} problems'}); "
+        f"inspect it with `python -m hifvla_ms.data inspect {data_dir}`"
+    )
     if problems:
         return 1
     eval_dir = args.out / "eval"
-    results = evaluate(EvalConfig(policy="expert", episodes_per_task=2, num_envs=cfg.num_envs, backend=cfg.backend,
-                                  out=eval_dir, video=1, image_size=cfg.image_size,
-                                  command="hifvla_ms.demo (expert on the default suite)"))
+    results = evaluate(
+        EvalConfig(
+            policy="expert",
+            episodes_per_task=2,
+            num_envs=cfg.num_envs,
+            backend=cfg.backend,
+            out=eval_dir,
+            video=1,
+            image_size=cfg.image_size,
+            command="hifvla_ms.demo (expert on the default suite)",
+        )
+    )
     o = results["overall"]
-    print(f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
-          f"report: {eval_dir / 'report.md'}")
-    print(f"[demo] open the viewer on the demo dataset: python -m hifvla_ms.view {data_dir} --port 8080 "
-          "(then browse to http://127.0.0.1:8080)")
+    print(
+        f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
+        f"report: {eval_dir / 'report.md'}"
+    )
+    print(
+        f"[demo] open the viewer on the demo dataset: python -m hifvla_ms.view {data_dir} --port 8080 "
+        "(then browse to http://127.0.0.1:8080)"
+    )
     return 0
 
 

@@ -34,7 +34,7 @@ from hifvla_ms.evaluation.results import (
     merge_results,
     versions,
 )
-from hifvla_ms.specs import load_spec, merge_spec_and_flags
+from hifvla_ms.specs import load_spec, merge_spec_and_flags, resolve_task_key, task_file_stem
 
 
 @dataclass
@@ -54,6 +54,7 @@ class EvalConfig:
     shard: tuple[int, int] = (0, 1)
     image_size: int | None = None
     warmup_calls: int = 3
+    max_episode_steps: int | None = None  # override the tasks' horizons (smoke runs); None = the suite's
     history_sweep: list[int] = field(default_factory=list)
     history_kinds: list[str] = field(default_factory=lambda: ["motion", "frames"])
     sweep_episodes: int = 2
@@ -62,8 +63,6 @@ class EvalConfig:
 
 def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
     """[(row key, task id, env kwargs, seeds)] for the run: suite seeds, or seed + i off-suite."""
-    from hifvla_ms.envs.registry import check_task_id
-
     suite = load_spec("tasks", cfg.suite)
     suite_tasks = suite.get("tasks", {})
     keys = cfg.tasks or [
@@ -71,17 +70,8 @@ def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
     ]
     rows = []
     for key in keys:
-        task_id, _, variant = key.partition(":")
-        check_task_id(task_id)
+        task_id, kwargs = resolve_task_key(key, cfg.suite)
         spec = suite_tasks.get(task_id, {})
-        kwargs = dict(spec.get("env_kwargs", {}))
-        if variant:
-            variants = spec.get("variants", {})
-            if variant not in variants:
-                raise ValueError(
-                    f"{task_id} has no variant {variant!r} in {suite['_path']}; known: {sorted(variants)}"
-                )
-            kwargs.update(variants[variant])
         seeds = list(spec.get("eval_seeds", []))
         if len(seeds) < cfg.episodes_per_task:
             # Off-suite tasks (or more episodes than the suite fixes): deterministic continuation.
@@ -97,9 +87,13 @@ def policy_factory(spec: str, task_id: str, seed: int):
     from hifvla_ms.policies.registry import load_policy, register_policy_scheme
 
     for scheme in ("ws", "wss"):
-        register_policy_scheme(scheme, lambda url, num_envs, task_id=None, **kw: RemotePolicy(url, num_envs, task_id))
+        register_policy_scheme(
+            scheme, lambda url, num_envs, task_id=None, **kw: RemotePolicy(url, num_envs, task_id)
+        )
     if "://" not in spec and spec not in ("expert", "random") and not Path(spec).exists():
-        raise FileNotFoundError(f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path")
+        raise FileNotFoundError(
+            f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path"
+        )
     kwargs = {"seed": seed} if spec in ("expert", "random") else {}
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
@@ -159,6 +153,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                 video_indices={idx for idx, _ in mine if idx < cfg.video},
                 record=cfg.record,
                 warmup_calls=cfg.warmup_calls,
+                max_episode_steps=cfg.max_episode_steps,
                 on_episode=on_episode,
             )
             for r in run.results:
@@ -170,7 +165,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             env_steps += run.timings.env_steps
             if run.video_frames:
                 clips = [run.video_frames[idx] for idx in sorted(run.video_frames)]
-                write_mp4(tile(clips), out / "videos" / f"{key.replace(':', '_')}.mp4")
+                write_mp4(tile(clips), out / "videos" / f"{task_file_stem(key)}.mp4")
             if run.records:
                 writer = DatasetWriter(
                     out / "rollouts",
@@ -182,6 +177,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                         ),
                         max_episode_steps=None,
                     ),
+                    name=task_file_stem(key),
                 )
                 for n, rec in enumerate(run.records):
                     attach_motion(
@@ -224,8 +220,16 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
         from hifvla_ms.evaluation.report import plot_latency_sweep
         from hifvla_ms.evaluation.sweep import run_sweep
 
-        results["sweep"] = run_sweep(cfg.policy, cfg.history_kinds, cfg.history_sweep, rows[0], cfg.sweep_episodes,
-                                     cfg.num_envs, cfg.backend, cfg.warmup_calls)
+        results["sweep"] = run_sweep(
+            cfg.policy,
+            cfg.history_kinds,
+            cfg.history_sweep,
+            rows[0],
+            cfg.sweep_episodes,
+            cfg.num_envs,
+            cfg.backend,
+            cfg.warmup_calls,
+        )
         plot_latency_sweep(results["sweep"], out / "latency_vs_history.png")
     (out / "timings.json").write_text(
         json.dumps(dict(policy_call_s=calls, motion_s=motion_s, motion_calls=motion_calls))
@@ -269,9 +273,13 @@ def parse_args(argv: list[str]) -> EvalConfig:
         "--record", action="store_true", default=None, help="save rollouts in the dataset format"
     )
     parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
-    parser.add_argument("--history-sweep", help="e.g. 0,1,2,4,8: latency against history length (checkpoints)")
+    parser.add_argument(
+        "--history-sweep", help="e.g. 0,1,2,4,8: latency against history length (checkpoints)"
+    )
     parser.add_argument("--history-kind", help="motion,frames (default both)")
-    parser.add_argument("--sweep-episodes", type=int, help="episodes of the first task per sweep row (default 2)")
+    parser.add_argument(
+        "--sweep-episodes", type=int, help="episodes of the first task per sweep row (default 2)"
+    )
     args = parser.parse_args(argv)
     flags = dict(
         policy=args.policy,
@@ -290,7 +298,9 @@ def parse_args(argv: list[str]) -> EvalConfig:
         history_kinds=args.history_kind.split(",") if args.history_kind else None,
         sweep_episodes=args.sweep_episodes,
     )
-    values = merge_spec_and_flags(parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags)
+    values = merge_spec_and_flags(
+        parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags
+    )
     if not values.get("policy"):
         parser.error("give --policy expert|random|CKPT|ws://HOST:PORT")
     cfg = EvalConfig(**values)
@@ -299,7 +309,9 @@ def parse_args(argv: list[str]) -> EvalConfig:
     if cfg.episodes_per_task < 1 or cfg.num_envs < 1:
         parser.error("--episodes-per-task and --num-envs must be >= 1")
     if cfg.history_sweep and (cfg.policy in ("expert", "random") or "://" in cfg.policy):
-        parser.error("--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT")
+        parser.error(
+            "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
+        )
     try:
         resolve_tasks(cfg)
         if (

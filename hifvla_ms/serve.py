@@ -1,7 +1,7 @@
 """`python -m hifvla_ms.serve`: serve a policy over websocket (protocol in hifvla_ms.evaluation.remote).
 
-    python -m hifvla_ms.serve --policy RUN_DIR|expert|random [--task T] --host 127.0.0.1 --port 8000
-    python -m hifvla_ms.eval --policy ws://127.0.0.1:8000 --task T ...
+python -m hifvla_ms.serve --policy RUN_DIR|expert|random [--task T] --host 127.0.0.1 --port 8000
+python -m hifvla_ms.eval --policy ws://127.0.0.1:8000 --task T ...
 """
 
 from __future__ import annotations
@@ -14,8 +14,11 @@ from hifvla_ms.evaluation.remote import DEFAULT_MAX_MESSAGE_BYTES, PolicyServer
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hifvla_ms.serve", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m hifvla_ms.serve",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--policy", required=True, help="a checkpoint path, or expert | random")
     parser.add_argument("--task", help="task id (needed for the scripted expert)")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
@@ -29,13 +32,18 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         factory = policy_factory(args.policy, args.task, args.seed)
-        server = PolicyServer(factory, host=args.host, port=args.port,
-                              max_message_bytes=int(args.max_message_mb * 2**20))
+        server = PolicyServer(
+            factory, host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20)
+        )
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+
     def ready() -> None:
-        print(f"serving {server.metadata['policy_id']} on ws://{args.host}:{server.port} (Ctrl-C to stop)", flush=True)
+        print(
+            f"serving {server.metadata['policy_id']} on ws://{args.host}:{server.port} (Ctrl-C to stop)",
+            flush=True,
+        )
 
     with contextlib.suppress(KeyboardInterrupt):
         server.serve_forever(on_ready=ready)

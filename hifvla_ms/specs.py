@@ -51,7 +51,9 @@ def load_spec(kind: str, name: str) -> dict:
     return doc
 
 
-def merge_spec_and_flags(parser, kind: str, name: str | None, table: str, fields: set[str], flags: dict) -> dict:
+def merge_spec_and_flags(
+    parser, kind: str, name: str | None, table: str, fields: set[str], flags: dict
+) -> dict:
     """Values for a CLI config: the spec's `[table]` (when `name` is given) overlaid by the flags that
     were set (not None). Unknown spec keys and unreadable specs are argparse errors naming the fix."""
     values: dict = {}
@@ -65,3 +67,27 @@ def merge_spec_and_flags(parser, kind: str, name: str | None, table: str, fields
         parser.error(f"{kind} spec {name!r} has unknown keys {sorted(unknown)}; known: {sorted(fields)}")
     values.update({k: v for k, v in flags.items() if v is not None})
     return values
+
+
+def resolve_task_key(key: str, suite: str = "hifvla_suite") -> tuple[str, dict]:
+    """`Task-v1` or `Task-v1:variant` -> (task id, env kwargs from the suite, variant applied)."""
+    from hifvla_ms.envs.registry import check_task_id
+
+    task_id, _, variant = key.partition(":")
+    check_task_id(task_id)
+    doc = load_spec("tasks", suite)
+    spec = doc.get("tasks", {}).get(task_id, {})
+    kwargs = dict(spec.get("env_kwargs", {}))
+    if variant:
+        variants = spec.get("variants", {})
+        if variant not in variants:
+            raise ValueError(
+                f"{task_id} has no variant {variant!r} in {doc['_path']}; known: {sorted(variants)}"
+            )
+        kwargs.update(variants[variant])
+    return task_id, kwargs
+
+
+def task_file_stem(key: str) -> str:
+    """File-name form of a task key: `Task-v1:variant` -> `Task-v1_variant`."""
+    return key.replace(":", "_")

@@ -47,12 +47,16 @@ def test_results_schema(expert_and_random):
     on_disk = json.loads((root / "expert" / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(expert))
     assert {"config", "tasks", "overall", "latency", "throughput", "schema_version"} <= set(on_disk)
-    assert on_disk["config"]["policy_id"] == "expert" and on_disk["config"]["versions"]["mani-skill"] == "3.0.1"
+    assert (
+        on_disk["config"]["policy_id"] == "expert" and on_disk["config"]["versions"]["mani-skill"] == "3.0.1"
+    )
     for t in [*on_disk["tasks"].values(), on_disk["overall"]]:
         lo, hi = t["ci95"]
         assert 0.0 <= lo <= t["success_once"] <= hi <= 1.0
         assert len(t["chain_rates"]) == t["num_subgoals"]
-        assert all(a >= b for a, b in zip(t["chain_rates"], t["chain_rates"][1:], strict=False))  # at least k, decreasing
+        assert all(
+            a >= b for a, b in zip(t["chain_rates"], t["chain_rates"][1:], strict=False)
+        )  # at least k, decreasing
     ep = on_disk["tasks"][BUTTONS]["per_episode"][0]
     assert {"seed", "success_once", "success_at_end", "subgoal_steps", "length", "reason"} <= set(ep)
     assert ep["reason"] == "success" and all(s > 0 for s in ep["subgoal_steps"])
@@ -86,7 +90,15 @@ def test_seed_invariance_across_num_envs(tmp_path):
 def test_shards_merge_to_the_single_run(tmp_path):
     single = _run(tmp_path, "single", policy="expert", tasks=[BUTTONS], episodes_per_task=3, num_envs=1)
     for i in range(2):
-        _run(tmp_path, f"shard{i}", policy="expert", tasks=[BUTTONS], episodes_per_task=3, num_envs=1, shard=(i, 2))
+        _run(
+            tmp_path,
+            f"shard{i}",
+            policy="expert",
+            tasks=[BUTTONS],
+            episodes_per_task=3,
+            num_envs=1,
+            shard=(i, 2),
+        )
     merged = merge_results([tmp_path / "shard0", tmp_path / "shard1"])
     assert merged["tasks"] == single["tasks"] and merged["overall"] == single["overall"]
 
@@ -99,7 +111,9 @@ class NaNForEnvOne(ExpertPolicy):
 
 
 def test_nan_actions_are_reported_per_env():
-    run = run_task(BUTTONS, [(0, 10000), (1, 10001)], lambda n: NaNForEnvOne(BUTTONS, n), num_envs=2, backend="cpu")
+    run = run_task(
+        BUTTONS, [(0, 10000), (1, 10001)], lambda n: NaNForEnvOne(BUTTONS, n), num_envs=2, backend="cpu"
+    )
     reasons = {r.seed_index: r for r in run.results}
     assert reasons[0].reason == "success"
     assert reasons[1].reason == "policy_error" and "non-finite" in reasons[1].detail
@@ -109,14 +123,15 @@ def test_nan_actions_are_reported_per_env():
 def test_served_policy_matches_local_and_dead_server_still_reports(tmp_path):
     server = PolicyServer(policy_factory("expert", BUTTONS, 0), port=0).start()
     try:
-        remote = _run(tmp_path, "remote", policy=f"ws://127.0.0.1:{server.port}", tasks=[BUTTONS], episodes_per_task=2)
+        remote = _run(
+            tmp_path, "remote", policy=f"ws://127.0.0.1:{server.port}", tasks=[BUTTONS], episodes_per_task=2
+        )
     finally:
         server.stop()
     local = _run(tmp_path, "local", policy="expert", tasks=[BUTTONS], episodes_per_task=2)
     strip = [{k: v for k, v in e.items()} for e in local["tasks"][BUTTONS]["per_episode"]]
     assert remote["tasks"][BUTTONS]["per_episode"] == strip
     assert remote["config"]["policy_id"].startswith("ws://")
-
 
 
 def _free_port() -> int:
@@ -127,13 +142,33 @@ def _free_port() -> int:
 
 def test_server_killed_mid_evaluation_still_reports(tmp_path):
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "hifvla_ms.serve", "--policy", "expert", "--task", BUTTONS,
-                               "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hifvla_ms.serve",
+            "--policy",
+            "expert",
+            "--task",
+            BUTTONS,
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert "serving" in server.stdout.readline()
         kill = lambda res: server.kill() if server.poll() is None else None  # noqa: E731
-        cfg = EvalConfig(out=tmp_path / "dead", backend="cpu", num_envs=2, policy=f"ws://127.0.0.1:{port}",
-                         tasks=[BUTTONS], episodes_per_task=4)
+        cfg = EvalConfig(
+            out=tmp_path / "dead",
+            backend="cpu",
+            num_envs=2,
+            policy=f"ws://127.0.0.1:{port}",
+            tasks=[BUTTONS],
+            episodes_per_task=4,
+        )
         dead = evaluate(cfg, on_episode_done=kill)  # SIGKILL the server as soon as one episode is done
     finally:
         server.kill()
@@ -177,14 +212,55 @@ def tiny_checkpoint(tmp_path_factory):
 
 def test_served_checkpoint_matches_local_checkpoint(tiny_checkpoint):
     units = [(0, 10000), (1, 10001), (2, 10002)]
-    local = run_task(BUTTONS, units, policy_factory(str(tiny_checkpoint), BUTTONS, 0), num_envs=2,
-                     backend="cpu", max_episode_steps=24)
+    local = run_task(
+        BUTTONS,
+        units,
+        policy_factory(str(tiny_checkpoint), BUTTONS, 0),
+        num_envs=2,
+        backend="cpu",
+        max_episode_steps=24,
+    )
     server = PolicyServer(policy_factory(str(tiny_checkpoint), BUTTONS, 0), port=0).start()
     try:
-        remote = run_task(BUTTONS, units, policy_factory(f"ws://127.0.0.1:{server.port}", BUTTONS, 0), num_envs=2,
-                          backend="cpu", max_episode_steps=24)
+        remote = run_task(
+            BUTTONS,
+            units,
+            policy_factory(f"ws://127.0.0.1:{server.port}", BUTTONS, 0),
+            num_envs=2,
+            backend="cpu",
+            max_episode_steps=24,
+        )
     finally:
         server.stop()
     assert [r.to_dict() for r in remote.results] == [r.to_dict() for r in local.results]
     assert all(r.length == 24 and r.reason == "timeout" for r in local.results)
     assert local.timings.motion_calls > 0  # the checkpoint asked for motion history and got it
+
+
+def test_record_writes_rollouts_with_predicted_foresight(tiny_checkpoint, tmp_path):
+    import h5py
+
+    from hifvla_ms.data import validate_dataset
+
+    cfg = EvalConfig(
+        out=tmp_path / "rec",
+        backend="cpu",
+        num_envs=2,
+        policy=str(tiny_checkpoint),
+        tasks=[BUTTONS],
+        episodes_per_task=2,
+        record=True,
+        max_episode_steps=12,
+        video=1,
+    )
+    results = evaluate(cfg)
+    rollouts = tmp_path / "rec" / "rollouts"
+    assert validate_dataset(rollouts) == ([], [])
+    with h5py.File(rollouts / f"{BUTTONS}.h5") as f:
+        g = f["traj_0"]
+        t = g["actions"].shape[0]
+        assert t == 12 and g["obs/sensor_data/base/rgb"].shape[0] == t + 1
+        assert g["obs/predicted_foresight/base"].shape == (t + 1, 4, 2, 4, 4)  # chunk 4, 4x4 grid at 64 px
+        assert g["obs/motion/base"].shape == (t + 1, 2, 4, 4)
+    assert results["tasks"][BUTTONS]["per_episode"][0]["length"] == 12
+    assert (tmp_path / "rec" / "videos" / f"{BUTTONS}.mp4").stat().st_size > 1000

@@ -112,5 +112,3 @@ def test_wrong_bowl_over_cube_fails():
     assert bool(info["fail"][0]) and not bool(info["subgoals"][0, 0])
     assert int(info["fail_reason"][0]) == FailReason.WRONG_ORDER
     env.close()
-
-

@@ -91,5 +91,3 @@ def test_two_blocks_variant():
     assert run_expert(TASK, seed=3, num_blocks=2)["success"]
     with pytest.raises(ValueError):
         make_env(TASK, num_blocks=4)
-
-

@@ -121,5 +121,3 @@ def test_latch_restored_from_state_dict():
     assert depth[colour] == pytest.approx(PressButtonsInOrderEnv.LATCH_DEPTH_M, abs=0.0015)
     assert bool(base.subgoals[0, 0]) and not base.subgoals[0, 1:].any()
     env.close()
-
-

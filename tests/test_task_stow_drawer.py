@@ -66,5 +66,3 @@ def test_cube_off_table_fails():
     assert bool(info["fail"][0]) and bool(terminated[0])
     assert int(info["fail_reason"][0]) == FailReason.OBJECT_OFF_TABLE
     env.close()
-
-

@@ -84,6 +84,10 @@ class EpisodeBuilder:
         self._seed = -1
         self._instruction = ""
 
+    def discard(self) -> None:
+        """Drop a half-built episode (it ended without a final transition, e.g. a policy error)."""
+        self._clear()
+
     @property
     def started(self) -> bool:
         return bool(self._obs)

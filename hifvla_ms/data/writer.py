@@ -94,15 +94,19 @@ def episode_json(ep: EpisodeRecord, episode_id: int) -> dict:
 class DatasetWriter:
     """Writes episodes of one task durably and consolidates them into `<task>.h5` / `<task>.json`."""
 
-    def __init__(self, out_dir: Path, task_id: str, env_info: dict, meta: dict | None = None):
+    def __init__(
+        self, out_dir: Path, task_id: str, env_info: dict, meta: dict | None = None, name: str | None = None
+    ):
+        """`name` is the file stem (default the task id; `Task-v1_variant` for suite variants)."""
         self.out_dir = Path(out_dir)
         self.task_id = task_id
+        self.name = name or task_id
         self.env_info = env_info
         self.meta = meta or {}
-        self.shard_dir = self.out_dir / SHARD_DIR / task_id
+        self.shard_dir = self.out_dir / SHARD_DIR / self.name
         self.shard_dir.mkdir(parents=True, exist_ok=True)
-        self.h5_path = self.out_dir / f"{task_id}.h5"
-        self.json_path = self.out_dir / f"{task_id}.json"
+        self.h5_path = self.out_dir / f"{self.name}.h5"
+        self.json_path = self.out_dir / f"{self.name}.json"
         self.attempts_path = self.shard_dir / "attempts.jsonl"
 
     # -- durable per-episode writes -----------------------------------------------------------------

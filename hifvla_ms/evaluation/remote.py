@@ -18,6 +18,7 @@ server binds to 127.0.0.1 unless told otherwise.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid
@@ -45,8 +46,12 @@ def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in _SAFE_KINDS:
             raise TypeError(f"refusing to send an array of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     return obj
@@ -89,7 +94,9 @@ def observation_message(td: TensorDictBase, env_idx: torch.Tensor, req: PolicyRe
     return obs
 
 
-def observation_tensordict(obs: dict, instructions: list[str], num_envs: int, env_ids: list[int]) -> TensorDict:
+def observation_tensordict(
+    obs: dict, instructions: list[str], num_envs: int, env_ids: list[int]
+) -> TensorDict:
     """Rebuild a TensorDict of `num_envs` rows with the sent envs' observations at `env_ids`."""
     td = TensorDict({}, batch_size=[num_envs])
     ids = torch.as_tensor(env_ids, dtype=torch.long)
@@ -109,8 +116,14 @@ def observation_tensordict(obs: dict, instructions: list[str], num_envs: int, en
 class RemotePolicy(BatchedPolicy):
     """A policy served by `python -m hifvla_ms.serve`; chunks are requested for the envs that need them."""
 
-    def __init__(self, url: str, num_envs: int, task_id: str | None = None, timeout_s: float = 30.0,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    def __init__(
+        self,
+        url: str,
+        num_envs: int,
+        task_id: str | None = None,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ):
         from websockets.sync.client import connect
 
         self.url, self.timeout_s = url, timeout_s
@@ -118,11 +131,15 @@ class RemotePolicy(BatchedPolicy):
             self._ws = connect(url, open_timeout=timeout_s, max_size=max_message_bytes, compression=None)
             meta = unpackb(self._ws.recv(timeout=timeout_s))
         except Exception as exc:
-            raise RemotePolicyError(f"cannot reach the policy server at {url}: {type(exc).__name__}: {exc}") from exc
+            raise RemotePolicyError(
+                f"cannot reach the policy server at {url}: {type(exc).__name__}: {exc}"
+            ) from exc
         if meta.get("protocol") != PROTOCOL:
             raise RemotePolicyError(f"{url} speaks {meta.get('protocol')!r}, expected {PROTOCOL!r}")
         self.metadata = meta
-        self.requirements = PolicyRequirements(**{**meta["requirements"], "cameras": tuple(meta["requirements"]["cameras"])})
+        self.requirements = PolicyRequirements(
+            **{**meta["requirements"], "cameras": tuple(meta["requirements"]["cameras"])}
+        )
         super().__init__(num_envs=num_envs, action_dim=int(meta["action_dim"]))
         self.policy_id = f"remote:{url}:{meta.get('policy_id')}"
         self.session = uuid.uuid4().hex
@@ -138,10 +155,19 @@ class RemotePolicy(BatchedPolicy):
             raise RemotePolicyError(self._dead)
         idx = env_idx.cpu()
         instr = td.get("instruction")
-        names = [str(getattr(instr[int(i)], "data", instr[int(i)])) for i in idx] if instr is not None else [""] * len(idx)
-        msg = dict(session=self.session, num_envs=self.num_envs, env_ids=idx.tolist(),
-                   reset=self._reset_pending[idx].tolist(), obs=observation_message(td, idx, self.requirements),
-                   instruction=names)
+        names = (
+            [str(getattr(instr[int(i)], "data", instr[int(i)])) for i in idx]
+            if instr is not None
+            else [""] * len(idx)
+        )
+        msg = dict(
+            session=self.session,
+            num_envs=self.num_envs,
+            env_ids=idx.tolist(),
+            reset=self._reset_pending[idx].tolist(),
+            obs=observation_message(td, idx, self.requirements),
+            instruction=names,
+        )
         try:
             self._ws.send(packb(msg))
             reply = unpackb(self._ws.recv(timeout=self.timeout_s))
@@ -158,23 +184,31 @@ class RemotePolicy(BatchedPolicy):
         return torch.from_numpy(np.array(reply["actions"], dtype=np.float32))
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # closing a dead socket must never mask the evaluation's result
             self._ws.close()
-        except Exception:  # closing a dead socket must never mask the evaluation's own result
-            pass
 
 
 # -- server --------------------------------------------------------------------------------------
 class PolicyServer:
     """Serve policies built by `make_policy(num_envs)`: one instance per connection and session."""
 
-    def __init__(self, make_policy: Callable[[int], BatchedPolicy], host: str = "127.0.0.1", port: int = 8000,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    def __init__(
+        self,
+        make_policy: Callable[[int], BatchedPolicy],
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ):
         self.make_policy = make_policy
         self.host, self.port, self.max_message_bytes = host, port, max_message_bytes
         probe = make_policy(1)
-        self.metadata = dict(protocol=PROTOCOL, policy_id=probe.policy_id, requirements=probe.requirements.to_dict(),
-                             action_dim=probe.action_dim, chunk=probe.requirements.chunk)
+        self.metadata = dict(
+            protocol=PROTOCOL,
+            policy_id=probe.policy_id,
+            requirements=probe.requirements.to_dict(),
+            action_dim=probe.action_dim,
+            chunk=probe.requirements.chunk,
+        )
         self._server = None
         self._thread: threading.Thread | None = None
 
@@ -203,14 +237,18 @@ class PolicyServer:
         td = observation_tensordict(msg["obs"], msg["instruction"], n, ids)
         with torch.no_grad():
             actions = policy.predict_chunk(td, env_idx)
-        return {"actions": actions.cpu().numpy().astype(np.float32),
-                "server_timing": {"infer_ms": (time.perf_counter() - t0) * 1000}}
+        return {
+            "actions": actions.cpu().numpy().astype(np.float32),
+            "server_timing": {"infer_ms": (time.perf_counter() - t0) * 1000},
+        }
 
     def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
         """Serve until interrupted; `on_ready()` runs once the socket listens (clients may connect)."""
         from websockets.sync.server import serve
 
-        with serve(self._handle, self.host, self.port, max_size=self.max_message_bytes, compression=None) as server:
+        with serve(
+            self._handle, self.host, self.port, max_size=self.max_message_bytes, compression=None
+        ) as server:
             self._server = server
             self.port = server.socket.getsockname()[1]
             if on_ready is not None:
@@ -221,7 +259,9 @@ class PolicyServer:
         """Serve in a background thread (tests, notebooks); `stop()` ends it."""
         from websockets.sync.server import serve
 
-        self._server = serve(self._handle, self.host, self.port, max_size=self.max_message_bytes, compression=None)
+        self._server = serve(
+            self._handle, self.host, self.port, max_size=self.max_message_bytes, compression=None
+        )
         self.port = self._server.socket.getsockname()[1]
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
         self._thread.start()

@@ -97,7 +97,10 @@ def run_task(
         policy = make_policy(n)
     except Exception as exc:  # e.g. the policy server is down: every episode of the task is a policy error
         detail = f"{type(exc).__name__}: {exc}"
-        failed = [EpisodeResult(task=task_id, seed_index=i, seed=s, reason="policy_error", detail=detail) for i, s in units]
+        failed = [
+            EpisodeResult(task=task_id, seed_index=i, seed=s, reason="policy_error", detail=detail)
+            for i, s in units
+        ]
         for res in failed:
             if on_episode is not None:
                 on_episode(res)
@@ -126,6 +129,9 @@ def run_task(
         [EpisodeBuilder(task_id, "pd_ee_delta_pose", cams, not need_rgb) for _ in range(n)] if record else []
     )
     records: list[EpisodeRecord] = []
+    # Predicted foresight per env and step (policies that expose `last_foresight_by_camera`), so a
+    # recording can show what the policy imagined beside what happened (viewer: predicted_foresight).
+    foresight: list[dict[str, list[np.ndarray]]] = [{} for _ in range(n)]
     results: list[EpisodeResult] = []
     calls = 0
     t_start = time.perf_counter()
@@ -154,6 +160,9 @@ def run_task(
             res.reason = "success"
         results.append(res)
         slots[i] = None
+        if record and builders[i].started:  # ended without a final transition: nothing to save
+            builders[i].discard()
+            foresight[i] = {}
         if on_episode is not None:
             on_episode(res)
 
@@ -211,8 +220,15 @@ def run_task(
                 if res.seed_index in frames:
                     frames[res.seed_index].append(annotate_frame(nxt["rgb", cams[0]][i].numpy(), res))
                 if record:
+                    for cam, pred in getattr(policy, "last_foresight_by_camera", {}).items():
+                        foresight[i].setdefault(cam, []).append(pred[i].numpy().copy())
                     rec = builders[i].add(td_out[i], end=end)
                     if rec is not None:
+                        for cam, rows in foresight[i].items():  # T rows (one per action) + the last again
+                            rec.obs[f"predicted_foresight/{cam}"] = np.stack([*rows, rows[-1]]).astype(
+                                np.float32
+                            )
+                        foresight[i] = {}
                         records.append(rec)
                 if end:
                     res.success_at_end = success

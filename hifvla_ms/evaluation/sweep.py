@@ -36,8 +36,12 @@ def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
             raise ValueError(f"--history-kind must be motion and/or frames, got {kind!r}")
         for h in lengths:
             model_kind = "markov" if h == 0 else ("hif" if kind == "motion" else "framestack")
-            cfg = dataclasses.replace(base, model=model_kind, history=h if h else base.history,
-                                      history_at_input=base.history_at_input and model_kind == "hif")
+            cfg = dataclasses.replace(
+                base,
+                model=model_kind,
+                history=h if h else base.history,
+                history_at_input=base.history_at_input and model_kind == "hif",
+            )
             same = cfg == base
             if same:
                 model = trained
@@ -48,8 +52,16 @@ def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
     return rows
 
 
-def run_sweep(checkpoint: str, kinds: list[str], lengths: list[int], task_row: tuple, episodes: int,
-              num_envs: int, backend: str, warmup_calls: int) -> list[dict]:
+def run_sweep(
+    checkpoint: str,
+    kinds: list[str],
+    lengths: list[int],
+    task_row: tuple,
+    episodes: int,
+    num_envs: int,
+    backend: str,
+    warmup_calls: int,
+) -> list[dict]:
     """Evaluate every history variant on `episodes` episodes of one task row; return the sweep rows."""
     from hifvla_ms.evaluation.runner import run_task
     from hifvla_ms.policies.checkpoint import CheckpointPolicy
@@ -58,14 +70,36 @@ def run_sweep(checkpoint: str, kinds: list[str], lengths: list[int], task_row: t
     units = list(enumerate(seeds[:episodes]))
     rows = []
     for kind, h, model, trained in history_variants(checkpoint, kinds, lengths):
-        run = run_task(task_id, units, lambda n, m=model, k=kind, hh=h: CheckpointPolicy(m, n, policy_id=f"{k}:h{hh}"),
-                       num_envs, backend=backend, env_kwargs=kwargs, warmup_calls=warmup_calls)
+        run = run_task(
+            task_id,
+            units,
+            lambda n, m=model, k=kind, hh=h: CheckpointPolicy(m, n, policy_id=f"{k}:h{hh}"),
+            num_envs,
+            backend=backend,
+            env_kwargs=kwargs,
+            warmup_calls=warmup_calls,
+        )
         lat = percentiles_ms(run.timings.policy_call_s)
-        motion_ms = run.timings.motion_s / run.timings.motion_calls * 1000 if run.timings.motion_calls else 0.0
+        motion_ms = (
+            run.timings.motion_s / run.timings.motion_calls * 1000 if run.timings.motion_calls else 0.0
+        )
         success = sum(r.success_once for r in run.results) / len(run.results) if trained else None
-        rows.append(dict(kind=kind, h=h, model=model.config.model, trained=trained, task=key, episodes=len(units),
-                         p50_ms=lat["p50_ms"], p95_ms=lat["p95_ms"], calls=lat["calls"],
-                         motion_ms=round(motion_ms, 4), chunk=model.config.chunk, success=success))
+        rows.append(
+            dict(
+                kind=kind,
+                h=h,
+                model=model.config.model,
+                trained=trained,
+                task=key,
+                episodes=len(units),
+                p50_ms=lat["p50_ms"],
+                p95_ms=lat["p95_ms"],
+                calls=lat["calls"],
+                motion_ms=round(motion_ms, 4),
+                chunk=model.config.chunk,
+                success=success,
+            )
+        )
     for kind in kinds:
         mine = [r for r in rows if r["kind"] == kind]
         h0 = next((r for r in mine if r["h"] == 0), mine[0])
