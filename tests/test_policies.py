@@ -148,12 +148,24 @@ def test_policy_needs_history_keys(data, tmp_path):
         policy(env_td(2, 0))
 
 
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as sock:  # bound then closed: nothing listens there
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def test_load_policy_specs(tmp_path):
     assert load_policy("random", num_envs=2).requirements.chunk == 1
     assert load_policy("expert", num_envs=2, task_id="PressButtonsInOrder-v1").requirements.privileged
     with pytest.raises(ValueError, match="task_id"):
         load_policy("expert", num_envs=2)
-    with pytest.raises(ValueError, match="ws://"):
-        load_policy("ws://localhost:8765", num_envs=2)
+    with pytest.raises(ValueError, match="no policy handler for grpc://"):
+        load_policy("grpc://localhost:8765", num_envs=2)
+    from hifvla_ms.evaluation.remote import RemotePolicyError
+
+    with pytest.raises(RemotePolicyError, match="cannot reach the policy server"):
+        load_policy(f"ws://127.0.0.1:{_closed_port()}", num_envs=2, timeout_s=5)
     with pytest.raises(ValueError, match="unknown policy"):
         load_policy(str(tmp_path / "nope"), num_envs=2)

@@ -3,8 +3,8 @@
 "expert"                 the scripted expert of `task_id` (kwargs: noise_std, seed, device)
 "random"                 uniform random actions (kwargs: seed)
 <path>                   a checkpoint folder, a training run folder (uses RUN/ckpt) or a file in one
-<scheme>://...           a scheme registered with `register_policy_scheme` (e.g. "ws" for a remote
-                         policy server, which the evaluator registers)
+ws:// or wss://          a remote policy server (`python -m hifvla_ms.serve`), as `RemotePolicy`
+<scheme>://...           any other scheme registered with `register_policy_scheme`
 """
 
 from __future__ import annotations
@@ -15,7 +15,15 @@ from pathlib import Path
 from hifvla_ms.policies.base import BatchedPolicy
 
 PolicyFactory = Callable[..., BatchedPolicy]
-_SCHEMES: dict[str, PolicyFactory] = {}
+
+
+def _remote(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
+    from hifvla_ms.evaluation.remote import RemotePolicy
+
+    return RemotePolicy(spec, num_envs=num_envs, task_id=task_id, **kw)
+
+
+_SCHEMES: dict[str, PolicyFactory] = {"ws": _remote, "wss": _remote}
 
 
 def register_policy_scheme(scheme: str, factory: PolicyFactory) -> None:
