@@ -91,15 +91,23 @@ def write_report(results: dict, out_dir: Path) -> Path:
             "",
             "## History sweep",
             "",
-            "| kind | h | p50 ms | p95 ms | ratio to h=0 | success |",
-            "|---|---|---|---|---|---|",
+            "| kind | h | model | p50 ms | p95 ms | ratio to h=0 | motion ms/step | ratio incl. motion | success |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in results["sweep"]:
             succ = "-" if r.get("success") is None else _pct(r["success"])
             lines.append(
-                f"| {r['kind']} | {r['h']} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['ratio_to_h0']:.2f}x | {succ} |"
+                f"| {r['kind']} | {r['h']} | {r['model']} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | "
+                f"{r['ratio_to_h0']:.2f}x | {r['motion_ms']:.3f} | {r['ratio_with_motion']:.2f}x | {succ} |"
             )
-        lines += ["", "![latency](latency_vs_history.png)"]
+        lines += [
+            "",
+            "Success is reported only for the row with the checkpoint's own trained configuration; the other rows "
+            "use fresh weights of the same size (latency does not depend on the weights). `ratio incl. motion` adds "
+            "the streaming motion extracted between two queries (chunk steps) to both sides.",
+            "",
+            "![latency](latency_vs_history.png)",
+        ]
     lines += ["", "![success](success.png)", ""]
     if (out_dir / "videos").exists():
         lines += ["## Videos", ""] + [
