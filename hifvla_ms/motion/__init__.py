@@ -6,17 +6,22 @@ with HiF-VLA's mean/std unless ``normalize=False``; see `hifvla_ms.motion.codec`
 """
 
 from .blockmatch import BlockMatchMotion
-from .codec import (
-    StreamingCodecMotion,
-    extract_video,
-    grid_shape,
-    motion_vectors_to_grid,
-    reencode_window_motion,
-)
 from .constants import BLOCK, DEFAULT_CODEC, DEFAULT_FPS, MV_MEAN, MV_STD
 from .history import MotionHistory, foresight_targets, foresight_targets_all
 from .normalize import standardize, to_pixels
 from .overlay import draw_motion_arrows
+
+# The codec half needs PyAV; import it on first use so the torch block matcher and the history
+# buffers work where PyAV is not installed (e.g. a bare GPU machine).
+_CODEC_NAMES = ("StreamingCodecMotion", "extract_video", "grid_shape", "motion_vectors_to_grid", "reencode_window_motion")
+
+
+def __getattr__(name: str):
+    if name in _CODEC_NAMES:
+        from . import codec
+
+        return getattr(codec, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "BLOCK",
