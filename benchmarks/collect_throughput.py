@@ -19,13 +19,24 @@ from hifvla_ms.collect import CollectConfig, collect
 
 def run(task: str, n: int, motion: str, episodes: int, image_size: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = CollectConfig(tasks=[task], num_episodes=episodes, num_envs=n, backend="cpu", image_size=image_size,
-                            cameras=["base", "hand"], motion=motion, out=Path(tmp), seed=0)
+        cfg = CollectConfig(
+            tasks=[task],
+            num_episodes=episodes,
+            num_envs=n,
+            backend="cpu",
+            image_size=image_size,
+            cameras=["base", "hand"],
+            motion=motion,
+            out=Path(tmp),
+            seed=0,
+        )
         return collect(cfg)["tasks"][task]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--task", default="PressButtonsInOrder-v1")
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--image-size", type=int, default=128)
@@ -39,11 +50,12 @@ def main() -> None:
     print(f"{'N':>2} {'motion':<7} {'env-steps/s':>11} {'episodes/min':>12} {'motion share':>12}")
     for n, motion, r in rows:
         share = r["motion_s"] / r["wall_s"]
-        print(f"{n:>2} {motion:<7} {r['env_steps_per_s']:>11.1f} {r['episodes_per_min']:>12.2f} {share:>11.1%}")
+        print(
+            f"{n:>2} {motion:<7} {r['env_steps_per_s']:>11.1f} {r['episodes_per_min']:>12.2f} {share:>11.1%}"
+        )
     base = {n: r["env_steps_per_s"] for n, m, r in rows if m == "none"}
     with_mv = {n: r["env_steps_per_s"] for n, m, r in rows if m == "mpeg4"}
-    print(f"N=2/N=1 speed-up (no motion): {base[2] / base[1]:.2f}x; "
-          f"(mpeg4): {with_mv[2] / with_mv[1]:.2f}x")
+    print(f"N=2/N=1 speed-up (no motion): {base[2] / base[1]:.2f}x; (mpeg4): {with_mv[2] / with_mv[1]:.2f}x")
     for n in (1, 2):
         print(f"N={n}: throughput with mpeg4 / without: {with_mv[n] / base[n]:.2f}x (across runs: noisy)")
 
