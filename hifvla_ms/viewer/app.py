@@ -56,7 +56,39 @@ def check_episode_index(refs: list[EpisodeRef], episode: int | None, path: Path 
     return episode
 
 
-class ViewerApp:
+class ServedViewer:
+    """What the replay and live viewers share: a viser server, a scene view and a background thread."""
+
+    server: viser.ViserServer
+    view: SceneView
+    _stop: threading.Event
+    _thread: threading.Thread
+
+    def node_poses(self) -> dict[str, np.ndarray]:
+        """Server-side poses of every body node: name -> float32 [episodes shown, 7] (p, wxyz)."""
+        return self.view.node_poses()
+
+    def serve_forever(self) -> None:
+        """Block until Ctrl-C, then shut down."""
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.server.stop()
+        self._release()
+
+    def _release(self) -> None:
+        """Free what a subclass holds beyond the server (e.g. a live env)."""
+
+
+class ViewerApp(ServedViewer):
     """Replay viewer for a dataset file, collection folder or evaluation folder.
 
     `episode` picks the episode in focus (global index, see `hifvla_ms.viewer.data`); `grid`
@@ -361,21 +393,3 @@ class ViewerApp:
             dt = 1.0 / (CONTROL_FPS * self.speed) - (time.perf_counter() - t0)
             if dt > 0:
                 time.sleep(dt)
-
-    def node_poses(self) -> dict[str, np.ndarray]:
-        """Server-side poses of every body node: name -> float32 [episodes shown, 7] (p, wxyz)."""
-        return self.view.node_poses()
-
-    def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.server.stop()

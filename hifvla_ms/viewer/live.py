@@ -15,7 +15,7 @@ import torch
 import viser
 from tensordict import TensorDict
 
-from hifvla_ms.viewer.app import CONTROL_FPS, task_scene
+from hifvla_ms.viewer.app import CONTROL_FPS, ServedViewer, task_scene
 from hifvla_ms.viewer.data import ViewerInputError
 from hifvla_ms.viewer.panel import camera_image
 from hifvla_ms.viewer.view3d import SceneView
@@ -23,7 +23,7 @@ from hifvla_ms.viewer.view3d import SceneView
 POLICIES = ("expert", "random")
 
 
-class LiveViewer:
+class LiveViewer(ServedViewer):
     """Runs `policy` ("expert" or "random") on `task` from episode seed `seed`, drawing every step."""
 
     def __init__(
@@ -153,20 +153,5 @@ class LiveViewer:
             ended = self.step()
             time.sleep(1.0 if ended else max(0.0, 1.0 / CONTROL_FPS - (time.perf_counter() - t0)))
 
-    def node_poses(self) -> dict[str, np.ndarray]:
-        return self.view.node_poses()
-
-    def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.server.stop()
+    def _release(self) -> None:
         self.env.close()
