@@ -5,7 +5,10 @@
 2. Validate the dataset and print where it went.
 3. Evaluate the scripted expert on the default suite (2 episodes per task row, fixed suite seeds,
    one tiled MP4 per task) into `outputs/demo/eval`, and print the path of `report.md`.
-4. Print the command that opens the viewer on the demo dataset.
+4. Train a `hif` policy on the demo dataset for a smoke-sized run (100 steps: it shows the
+   pipeline, not a useful policy) into `outputs/demo/train`, and evaluate that checkpoint on the
+   same suite (1 episode per task row) into `outputs/demo/eval_hif`.
+5. Print the command that opens the viewer on the demo dataset.
 """
 
 from __future__ import annotations
