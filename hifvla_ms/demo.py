@@ -64,6 +64,36 @@ def main(argv: list[str] | None = None) -> int:
         f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
         f"report: {eval_dir / 'report.md'}"
     )
+    from hifvla_ms.train import TrainConfig, train
+
+    ckpt = train(
+        TrainConfig(
+            data=[data_dir],
+            out=args.out / "train",
+            model="hif",
+            cameras=["base"],
+            steps=100,
+            batch_size=16,
+            seed=0,
+            log_every=20,
+            ckpt_every=100,
+        )
+    )
+    trained = evaluate(
+        EvalConfig(
+            policy=str(ckpt),
+            episodes_per_task=1,
+            num_envs=cfg.num_envs,
+            backend=cfg.backend,
+            out=args.out / "eval_hif",
+            command="hifvla_ms.demo (100-step hif on the default suite)",
+        )
+    )
+    t = trained["overall"]
+    print(
+        f"[demo] hif (100 training steps): success {t['success_once']:.0%} over {t['episodes']} episodes, "
+        f"policy p50 {trained['latency']['p50_ms']} ms; report: {args.out / 'eval_hif' / 'report.md'}"
+    )
     print(
         f"[demo] open the viewer on the demo dataset: python -m hifvla_ms.view {data_dir} --port 8080 "
         "(then browse to http://127.0.0.1:8080)"
