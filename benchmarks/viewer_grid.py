@@ -27,7 +27,9 @@ def free_port() -> int:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("path", type=Path)
     parser.add_argument("--grids", default="1,16")
     args = parser.parse_args()
@@ -43,7 +45,15 @@ def main() -> None:
                 app.set_step(step)
                 times.append(time.perf_counter() - t)
             times.sort()
-            rows.append((grid, len(app.shown), show_s, statistics.median(times) * 1e3, times[int(0.95 * len(times))] * 1e3))
+            rows.append(
+                (
+                    grid,
+                    len(app.shown),
+                    show_s,
+                    statistics.median(times) * 1e3,
+                    times[int(0.95 * len(times))] * 1e3,
+                )
+            )
         finally:
             app.close()
     print(f"\n{args.path}: server-side cost of the viewer")

@@ -13,7 +13,13 @@ from .overlay import draw_motion_arrows
 
 # The codec half needs PyAV; import it on first use so the torch block matcher and the history
 # buffers work where PyAV is not installed (e.g. a bare GPU machine).
-_CODEC_NAMES = ("StreamingCodecMotion", "extract_video", "grid_shape", "motion_vectors_to_grid", "reencode_window_motion")
+_CODEC_NAMES = (
+    "StreamingCodecMotion",
+    "extract_video",
+    "grid_shape",
+    "motion_vectors_to_grid",
+    "reencode_window_motion",
+)
 
 
 def __getattr__(name: str):
@@ -22,6 +28,7 @@ def __getattr__(name: str):
 
         return getattr(codec, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "BLOCK",
