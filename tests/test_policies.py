@@ -11,19 +11,11 @@ from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint, sav
 from hifvla_ms.policies.history import HistorySupplier
 from hifvla_ms.policies.models import HifPolicyModel
 from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
-from hifvla_ms.training.synthetic import SyntheticWindows
+from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
 torch.set_num_threads(1)
 H, N_CHUNK, IMG, G = 4, 8, 64, 4
-TINY = dict(
-    dim=32,
-    heads=2,
-    vision_channels=(8, 16, 16, 16),
-    hindsight_channels=8,
-    insight_layers=1,
-    hindsight_layers=1,
-    expert_layers=2,
-)
+TINY = TINY_MODEL
 
 
 @pytest.fixture(scope="module")

@@ -9,18 +9,10 @@ import torch
 from safetensors.torch import load_file
 
 from hifvla_ms.train import TrainConfig, make_dagger, parse_args, train
-from hifvla_ms.training.synthetic import SyntheticWindows
+from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
 torch.set_num_threads(1)
-TINY = dict(
-    dim=32,
-    heads=2,
-    vision_channels=(8, 16, 16, 16),
-    hindsight_channels=8,
-    insight_layers=1,
-    hindsight_layers=1,
-    expert_layers=2,
-)
+TINY = TINY_MODEL
 
 
 @pytest.fixture(scope="module")

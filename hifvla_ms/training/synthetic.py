@@ -72,3 +72,15 @@ class SyntheticWindows:
 
 
 __all__ = ["SyntheticWindows"]
+
+
+# The smallest sensible network (HifConfig overrides): for tests and smoke runs on 2 cores.
+TINY_MODEL = dict(
+    dim=32,
+    heads=2,
+    vision_channels=(8, 16, 16, 16),
+    hindsight_channels=8,
+    insight_layers=1,
+    hindsight_layers=1,
+    expert_layers=2,
+)
