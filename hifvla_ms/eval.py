@@ -314,13 +314,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
         )
     try:
         resolve_tasks(cfg)
-        if (
-            not cfg.policy.startswith(("expert", "random", "ws://", "wss://"))
-            and not Path(cfg.policy).exists()
-        ):
-            raise ValueError(
-                f"--policy {cfg.policy!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint"
-            )
+        policy_factory(cfg.policy, "", cfg.seed)  # validates the spec; builds nothing yet
     except (ValueError, FileNotFoundError) as exc:
         parser.error(str(exc))
     return cfg

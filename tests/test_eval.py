@@ -193,7 +193,6 @@ def test_bad_arguments(capsys):
         parse_args(["--policy", "expert", "--task", f"{BUTTONS}:no_such_variant"])
     assert "no_cue" in capsys.readouterr().err
     assert main(["compare", "/no/a", "/no/b"]) == 1
-    torch.manual_seed(0)
 
 
 @pytest.fixture(scope="module")

@@ -173,9 +173,7 @@ class ManiSkillEnv(EnvBase):
         if getattr(self, "sim", None) is not None:
             self.sim.close()
             self.sim = None
-        super().close(
-            raise_if_closed=raise_if_closed
-        ) if "raise_if_closed" in EnvBase.close.__code__.co_varnames else super().close()
+        super().close(raise_if_closed=raise_if_closed)
 
 
 def resolve_backend(backend: str) -> str:

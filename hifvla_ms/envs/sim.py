@@ -25,7 +25,7 @@ import torch
 
 Readout = dict[tuple[str, ...], torch.Tensor]
 
-OBS_MODES = {"rgb": "rgb", "state": "state"}
+OBS_MODES = ("rgb", "state")  # our names are ManiSkill's obs_mode names
 
 
 @dataclass
@@ -53,10 +53,10 @@ def build_maniskill_env(cfg: SimConfig):
 
     check_task_id(cfg.task_id)
     if cfg.obs not in OBS_MODES:
-        raise ValueError(f"obs must be one of {sorted(OBS_MODES)}, got {cfg.obs!r}")
+        raise ValueError(f"obs must be one of {OBS_MODES}, got {cfg.obs!r}")
     kwargs: dict[str, Any] = dict(
         num_envs=cfg.num_envs,
-        obs_mode=OBS_MODES[cfg.obs],
+        obs_mode=cfg.obs,
         sim_backend=cfg.sim_backend,
         # State-only envs never render: skipping the render system saves start-up time and memory.
         render_backend=cfg.render_backend if cfg.obs == "rgb" else "none",

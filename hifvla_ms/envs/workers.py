@@ -38,15 +38,10 @@ def _worker_main(conn: Connection, cfg: SimConfig) -> None:
         except (EOFError, KeyboardInterrupt):
             break
         try:
-            if cmd == "reset":
-                result = _to_numpy(sim.reset(np.asarray([arg]), None))
+            if cmd == "reset":  # the new episode's instruction travels with its first observation
+                result = (_to_numpy(sim.reset(np.asarray([arg]), None)), sim.instructions)
             elif cmd == "step":
                 result = _to_numpy(sim.step(arg[None]))
-            elif cmd == "instructions":
-                result = sim.instructions
-            elif cmd == "call":
-                name, args, kwargs = arg
-                result = getattr(sim.base, name)(*args, **kwargs)
             elif cmd == "close":
                 sim.close()
                 conn.send(("ok", None))
@@ -101,11 +96,13 @@ class CpuWorkerPool:
         self.cameras = meta["cameras"]
         self.seeds = np.zeros(num_envs, dtype=np.int64)
         self._last: list[dict] = [{} for _ in range(num_envs)]
+        self._instructions: list[str] = [""] * num_envs
 
     # -- the ManiSkillSim interface ---------------------------------------------------------------
     @property
     def instructions(self) -> list[str]:
-        return [s for i in range(self.num_envs) for s in self._call(i, "instructions", None)]
+        """Per-env instructions as of each worker's last reset."""
+        return list(self._instructions)
 
     def reset(self, seeds: np.ndarray, env_idx: np.ndarray | None = None) -> Readout:
         idx = np.arange(self.num_envs) if env_idx is None else np.asarray(env_idx, dtype=np.int64)
@@ -113,7 +110,7 @@ class CpuWorkerPool:
         for i, s in zip(idx, seeds, strict=True):
             self._send(int(i), "reset", int(s))
         for i, s in zip(idx, seeds, strict=True):
-            self._last[int(i)] = self._recv(int(i))
+            self._last[int(i)], (self._instructions[int(i)],) = self._recv(int(i))
             self.seeds[int(i)] = s
         # Envs that were not reset report their last observation (TorchRL merges by the "_reset" mask).
         return self._stack(reset=True)
@@ -125,10 +122,6 @@ class CpuWorkerPool:
         for i in range(self.num_envs):
             self._last[i] = self._recv(i)
         return self._stack(reset=False)
-
-    def call(self, env_i: int, method: str, *args, **kwargs):
-        """Call a method of worker `env_i`'s unwrapped ManiSkill env and return its (picklable) result."""
-        return self._call(env_i, "call", (method, args, kwargs))
 
     def close(self) -> None:
         for i, (conn, proc) in enumerate(zip(self._conns, self._procs, strict=True)):
@@ -158,10 +151,6 @@ class CpuWorkerPool:
             k for k in self._last[0] if not (reset and k in (("reward",), ("terminated",), ("truncated",)))
         ]
         return {k: torch.from_numpy(np.concatenate([d[k] for d in self._last], axis=0)) for k in keys}
-
-    def _call(self, i: int, cmd: str, arg):
-        self._send(i, cmd, arg)
-        return self._recv(i)
 
     def _send(self, i: int, cmd: str, arg) -> None:
         try:

@@ -199,7 +199,6 @@ def run_task(
             timings.env_steps += int(active.sum())
             nxt = td_out["next"]
             info = nxt["info"]
-            ended = []
             for i, res in enumerate(slots):
                 if res is None:
                     continue
@@ -240,13 +239,10 @@ def run_task(
                     if failed and not reason:
                         reason = "fail"
                     finish(i, reason if (failed and not res.success_once) else "")
-                    ended.append(i)
             td = step_mdp(td_out)
             refill = [i for i in range(n) if slots[i] is None][: len(queue)]
             if refill:
                 td = start(refill, td)
-            if ended and not queue and all(s is None for s in slots):
-                break
     finally:
         timings.motion_s = history.motion_s
         timings.motion_calls = history.motion_calls
