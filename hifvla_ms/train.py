@@ -28,6 +28,7 @@ from tqdm import tqdm
 from hifvla_ms.policies.checkpoint import load_checkpoint, load_training_state, save_checkpoint
 from hifvla_ms.policies.models import HifPolicyModel, num_parameters
 from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
+from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
 
 
 @dataclass
@@ -176,12 +177,17 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     # -- DAgger pieces: env, expert, on-policy collector, replay buffer --------------------------
     dagger = buffer = None
     if cfg.dagger:
-        dagger, buffer = make_dagger(cfg, model)
-        if resuming and step > cfg.steps:
-            print("note: --resume restarts DAgger with an empty replay buffer", file=sys.stderr)
+        # A resumed run's env starts from other seeds than the first run's, so it visits new states.
+        dagger, buffer = make_dagger(cfg, model, seed_offset=step)
+        if resuming and (ckpt_dir / REPLAY_FILE).exists():
+            restored = load_replay(buffer, ckpt_dir / REPLAY_FILE)
+            print(f"resumed the DAgger replay buffer: {restored} samples", file=sys.stderr)
 
     def save() -> None:
         training = {"step": step, "train_config": json.loads(json.dumps(asdict(cfg), default=str))}
+        if buffer is not None:  # before the weights: a checkpoint never points past its buffer
+            ckpt_dir.mkdir(parents=True, exist_ok=True)
+            save_replay(buffer, ckpt_dir / REPLAY_FILE)
         save_checkpoint(ckpt_dir, model, optimizer, training, _rng_state(offline))
         plot_losses(log_path, out / "loss.png")
 
@@ -238,7 +244,7 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     return ckpt_dir
 
 
-def make_dagger(cfg: TrainConfig, model: HifPolicyModel):
+def make_dagger(cfg: TrainConfig, model: HifPolicyModel, seed_offset: int = 0):
     """(DaggerCollector over a fresh batched env, TorchRL replay buffer) for `cfg.task`."""
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
@@ -257,7 +263,7 @@ def make_dagger(cfg: TrainConfig, model: HifPolicyModel):
         obs="rgb",
         cameras=mc.cameras,
         image_size=mc.image_size,
-        seed=cfg.seed + 1000,  # not the demonstration seeds
+        seed=cfg.seed + 1000 + seed_offset,  # not the demonstration seeds
     )
     policy = CheckpointPolicy(model, cfg.num_envs, policy_id=f"dagger:{mc.model}")
     expert = make_expert(cfg.task, num_envs=cfg.num_envs, device=env.device)

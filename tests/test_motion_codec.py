@@ -104,6 +104,27 @@ def _textured_clip(t: int, size: int, step: tuple[int, int], seed: int) -> np.nd
 
 
 @pytest.mark.parametrize("codec", ["mpeg4", "h264"])
+def test_unclipped_frames_never_put_two_vectors_on_one_pixel(codec: str) -> None:
+    # The grid conversion skips its last-write-wins sort when no position was clipped; that is
+    # exact only if real decoders export at most one vector per block centre. Check the decoder.
+    from hifvla_ms.motion.codec import _open_pair, _to_yuv
+
+    clip = _textured_clip(8, 64, (3, -2), seed=4)
+    enc, dec = _open_pair(codec, 64, 64, 6)
+    packets = [p for i, f in enumerate(clip) for p in enc.encode(_to_yuv(f, i))] + list(enc.encode(None))
+    seen = 0
+    for frame in [f for p in packets for f in dec.decode(p)]:
+        side = frame.side_data.get("MOTION_VECTORS")
+        if side is None:
+            continue
+        mvs = side.to_ndarray()
+        pixels = mvs["dst_y"].astype(np.int64) * 64 + mvs["dst_x"]
+        assert len(np.unique(pixels)) == len(pixels)
+        seen += len(pixels)
+    assert seen > 0
+
+
+@pytest.mark.parametrize("codec", ["mpeg4", "h264"])
 def test_streaming_equals_offline_bit_for_bit_with_resets(codec: str) -> None:
     n, t, size = 3, 7, 64
     clips = [_textured_clip(t, size, (e + 1, -e), seed=e) for e in range(n)]

@@ -133,3 +133,19 @@ def test_dagger_round_adds_expert_labels_from_policy_states(data, tmp_path):
     batch = torch.cat([batch, buffer.sample(2).select(*batch.keys(True, True))])
     metrics = train_step(model, torch.optim.AdamW(model.parameters()), batch, 1.0)
     assert torch.isfinite(torch.tensor(metrics["loss"]))
+
+
+def test_dagger_resume_keeps_the_replay_buffer(data, tmp_path):
+    # Round 1 fills the buffer and the checkpoint saves it; the resumed run's round 2 adds to it.
+    kw = dict(dagger=True, task="PressButtonsInOrder-v1", num_envs=2, steps=2, dagger_steps=2)
+    kw.update(dagger_frames=2 * 16, log_every=1)
+    train(config(tmp_path, "dag", dagger_rounds=1, **kw), dataset=data)
+    run = tmp_path / "dag"
+    saved = load_file(str(run / "ckpt" / "replay.safetensors"))
+    assert saved["actions"].shape == (18, 8, 7) and saved["hindsight.base"].shape == (18, 4, 2, 4, 4)
+    train(config(tmp_path, "dag", dagger_rounds=2, resume=True, **kw), dataset=data)
+    rounds = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if "dagger_round" in x]
+    assert [(r["step"], r["added"], r["buffer"]) for r in rounds] == [(2, 18, 18), (4, 18, 36)]
+    resaved = load_file(str(run / "ckpt" / "replay.safetensors"))
+    assert resaved["actions"].shape[0] == 36
+    assert torch.equal(resaved["actions"][:18], saved["actions"])

@@ -23,6 +23,7 @@ same cell. That is HiF-VLA's tensor, so it is ours; see `motion_vectors_to_grid`
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from fractions import Fraction
 from typing import Any
 
@@ -85,16 +86,20 @@ def motion_vectors_to_grid(
     dy = src * mvs["motion_y"] / scale
     if normalize:
         dx, dy = standardize(dx, dy, width, height)
-    px = np.clip(mvs["dst_x"].astype(np.int64), 0, width - 1)
-    py = np.clip(mvs["dst_y"].astype(np.int64), 0, height - 1)
-    # Last write per pixel wins: unique over the reversed order keeps each pixel's last vector.
-    pixel = py * width + px
-    _, first_in_reversed = np.unique(pixel[::-1], return_index=True)
-    keep = len(pixel) - 1 - first_in_reversed
-    cell = (py[keep] // block) * gw + px[keep] // block
+    raw_x, raw_y = mvs["dst_x"].astype(np.int64), mvs["dst_y"].astype(np.int64)
+    px, py = np.clip(raw_x, 0, width - 1), np.clip(raw_y, 0, height - 1)
+    if (px != raw_x).any() or (py != raw_y).any():
+        # Last write per pixel wins: unique over the reversed order keeps each pixel's last vector.
+        # Only clipping can make two vectors share a pixel (block centres are distinct, and there
+        # are no B-frames), so unclipped frames skip this sort: it runs at every live step.
+        pixel = py * width + px
+        _, first_in_reversed = np.unique(pixel[::-1], return_index=True)
+        keep = len(pixel) - 1 - first_in_reversed
+        px, py, dx, dy = px[keep], py[keep], dx[keep], dy[keep]
+    cell = (py // block) * gw + px // block
     pooled = np.full((2, gh * gw), _FILL, dtype=np.float64)
-    np.maximum.at(pooled[0], cell, dx[keep])
-    np.maximum.at(pooled[1], cell, dy[keep])
+    np.maximum.at(pooled[0], cell, dx)
+    np.maximum.at(pooled[1], cell, dy)
     pooled[pooled < _EMPTY_BELOW] = 0.0
     return pooled.reshape(2, gh, gw).astype(np.float32)
 
@@ -253,13 +258,18 @@ class StreamingCodecMotion:
         block: int = BLOCK,
         *,
         normalize: bool = True,
+        workers: int = 1,
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if num_envs < 1 or workers < 1:
+            raise ValueError(f"num_envs and workers must be >= 1, got {num_envs}, {workers}")
         self.size = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
         self.num_envs = num_envs
         self.grid = grid_shape(*self.size, block)
         self._streams = [_Stream(codec, *self.size, fps, block, normalize) for _ in range(num_envs)]
+        # The envs' streams are independent and libavcodec/swscale run without the GIL, so a few
+        # threads encode several envs at once. Each stream is only ever touched by one task.
+        workers = min(workers, num_envs)
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="motion") if workers > 1 else None
 
     def step(self, frames: Any) -> np.ndarray:
         """Feed one uint8 RGB frame per env ``[N, H, W, 3]``; get this step's ``[N, 2, Gh, Gw]``."""
@@ -268,12 +278,20 @@ class StreamingCodecMotion:
             raise ValueError(
                 f"frames must have one frame per env: leading dim {self.num_envs}, got {frames.shape[0]}"
             )
-        return np.stack([s.push(f) for s, f in zip(self._streams, frames, strict=True)])
+        if self._pool is None:
+            return np.stack([s.push(f) for s, f in zip(self._streams, frames, strict=True)])
+        return np.stack(list(self._pool.map(_Stream.push, self._streams, frames)))
 
     def reset(self, env_idx: int | Sequence[int] | np.ndarray | None = None) -> None:
         """Restart the streams of `env_idx` (all when None): their next frame is a new I-frame."""
         for i in env_indices(env_idx, self.num_envs):
             self._streams[i].restart()
+
+    def close(self) -> None:
+        """Stop the worker threads (a no-op with one worker); later steps run serially."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
 
 def reencode_window_motion(

@@ -21,11 +21,14 @@ from ._utils import env_indices
 
 
 class MotionHistory:
-    """Batched ring buffer of motion grids returning HiF-VLA's ``[N, h, 2, Gh, Gw]`` window.
+    """Batched sliding window of motion grids holding HiF-VLA's ``[N, h, 2, Gh, Gw]`` window.
 
     Call `push` once per observed frame and env, frame 0 included (its grid is ignored, since
-    HiF-VLA's frame-0 grid is zeros by construction). `push` is O(1) per env; `get` gathers the
-    window from the ring. `reset` restarts the listed envs at "no frame seen".
+    HiF-VLA's frame-0 grid is zeros by construction). The window itself is the state: a push
+    shifts it by one step and appends the new grid, and an env's first real grid fills every slot
+    (the rule's "repeat at the front"). So `get` is free, which matters because it runs at every
+    policy query and its cost is counted in hif's latency. `reset` restarts the listed envs at
+    "no frame seen".
     """
 
     def __init__(
@@ -41,9 +44,8 @@ class MotionHistory:
             raise ValueError(f"num_envs and h must be >= 1, got num_envs={num_envs}, h={h}")
         gh, gw = (grid, grid) if isinstance(grid, int) else grid
         self.num_envs, self.h, self.grid = num_envs, h, (gh, gw)
-        self._ring = torch.zeros(num_envs, h, 2, gh, gw, device=device, dtype=dtype)
-        # Frames seen since reset; frame k >= 1 lives in slot (k - 1) % h.
-        self._seen = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self._window = torch.zeros(num_envs, h, 2, gh, gw, device=device, dtype=dtype)
+        self._seen = torch.zeros(num_envs, dtype=torch.long, device=device)  # frames since reset
 
     @property
     def t(self) -> torch.Tensor:
@@ -52,30 +54,32 @@ class MotionHistory:
 
     def push(self, mv: Any) -> None:
         """Append this step's grid ``[N, 2, Gh, Gw]`` (torch or numpy) for every env."""
-        mv = torch.as_tensor(mv, device=self._ring.device, dtype=self._ring.dtype)
+        mv = torch.as_tensor(mv, device=self._window.device, dtype=self._window.dtype)
         expected = (self.num_envs, 2, *self.grid)
         if tuple(mv.shape) != expected:
             raise ValueError(f"mv must have shape {expected} ([N, 2, Gh, Gw]), got {tuple(mv.shape)}")
-        rows = torch.arange(self.num_envs, device=self._ring.device)
-        slot = (self._seen - 1).clamp(min=0) % self.h
-        real = self._seen >= 1  # frame 0's grid is not stored
-        self._ring[rows[real], slot[real]] = mv[real]
+        # A new tensor each push, so a window handed out by `get` never changes afterwards.
+        window = torch.cat([self._window[:, 1:], mv[:, None]], dim=1)
+        first = self._seen == 1  # frame 1: its grid fills the window
+        if first.any():
+            window[first] = mv[first, None].expand(-1, self.h, -1, -1, -1)
+        fresh = self._seen == 0  # frame 0 (the I-frame): the window stays all zeros
+        if fresh.any():
+            window[fresh] = 0
+        self._window = window
         self._seen += 1
 
     def get(self) -> torch.Tensor:
-        """The window ``[N, h, 2, Gh, Gw]`` at each env's current step (a new tensor)."""
-        t = self.t.clamp(min=0)[:, None]  # [N, 1]
-        j = torch.arange(self.h, device=self._ring.device)[None]  # [1, h]
-        frame = torch.maximum(t - self.h + 1 + j, torch.ones_like(j))  # frames max(1, t-h+1+j)
-        slot = (frame - 1) % self.h
-        window = self._ring[torch.arange(self.num_envs, device=slot.device)[:, None], slot]
-        return window * (t >= 1).to(window.dtype)[:, :, None, None, None]  # zeros at t <= 0
+        """The window ``[N, h, 2, Gh, Gw]`` at each env's current step (never modified later)."""
+        return self._window
 
     def reset(self, env_idx: Any = None) -> None:
         """Forget the listed envs' history (all when None); int, index list or boolean mask."""
-        idx = torch.as_tensor(env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._ring.device)
+        idx = torch.as_tensor(env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._window.device)
         self._seen[idx] = 0
-        self._ring[idx] = 0
+        window = self._window.clone()  # copy on write: earlier `get` results stay as they were
+        window[idx] = 0
+        self._window = window
 
 
 def _check_motion(motion: Any) -> torch.Tensor | np.ndarray:

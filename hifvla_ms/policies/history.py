@@ -24,11 +24,14 @@ from hifvla_ms.policies.base import PolicyRequirements, episode_starts
 class HistorySupplier:
     """Per-env motion or frame history for N envs, updated one step at a time."""
 
-    def __init__(self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4"):
+    def __init__(
+        self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4", workers: int = 1
+    ):
         self.req = requirements
         self.num_envs = num_envs
         self.h = requirements.history_length
         self.codec = codec
+        self.workers = workers  # codec threads over the envs (see StreamingCodecMotion)
         self.motion_s = 0.0  # time spent in motion extraction since construction
         self.motion_calls = 0
         self._streams: dict[str, StreamingCodecMotion] = {}
@@ -48,7 +51,8 @@ class HistorySupplier:
         for cam in self.req.cameras:
             frame = td.get(("rgb", cam))
             if self.req.history == "motion":
-                td.set(("hindsight", cam), self._motion(cam, frame, starts).to(td.device))
+                window = self._motion(cam, frame, starts)
+                td.set(("hindsight", cam), window if td.device is None else window.to(td.device))
             else:
                 td.set(("frames", cam), self._frame_window(cam, frame, starts))
         return td
@@ -57,7 +61,7 @@ class HistorySupplier:
         t0 = time.perf_counter()
         if cam not in self._streams:
             self._streams[cam] = StreamingCodecMotion(
-                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec
+                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec, workers=self.workers
             )
             grid = self._streams[cam].grid
             self._windows[cam] = MotionHistory(self.num_envs, self.h, grid)
@@ -65,12 +69,16 @@ class HistorySupplier:
             idx = starts.nonzero().squeeze(-1).numpy()
             self._streams[cam].reset(idx)
             self._windows[cam].reset(idx)
-        mv = self._streams[cam].step(frame.cpu().numpy())
-        self._windows[cam].push(mv)
+        self._windows[cam].push(torch.from_numpy(self._streams[cam].step(frame.cpu().numpy())))
         window = self._windows[cam].get()
         self.motion_s += time.perf_counter() - t0
         self.motion_calls += 1
         return window
+
+    def close(self) -> None:
+        """Stop the codec threads (with `workers` > 1)."""
+        for stream in self._streams.values():
+            stream.close()
 
     def _frame_window(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         # Window of the h frames *before* the current one; at an episode start it is the first

@@ -15,6 +15,7 @@ episode. Foresight targets do not exist for these samples (`motion_mask` = 0).
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -137,3 +138,35 @@ class DaggerCollector:
 
 
 __all__ = ["DaggerActor", "DaggerCollector", "ExpertChunkLabeler"]
+
+
+# -- replay persistence (for --resume) -----------------------------------------------------------
+REPLAY_FILE = "replay.safetensors"
+
+
+def save_replay(buffer, path: Path) -> None:
+    """Write the replay buffer's samples to `path` (safetensors, atomically).
+
+    TorchRL's `ReplayBuffer.dumps` would do this but also writes a pickle (`prefetch.pkl`), and
+    our checkpoints load no pickle. Only the contents are kept: on load they are re-added in
+    order, which restores the round-robin writer's position; the sampler's RNG is not kept.
+    """
+    from safetensors.torch import save_file
+
+    samples = buffer[: len(buffer)] if len(buffer) else TensorDict({}, batch_size=[0])
+    flat = samples.flatten_keys(".")
+    tmp = path.with_suffix(".tmp")
+    save_file({k: v.contiguous().cpu() for k, v in flat.items()}, str(tmp))
+    tmp.replace(path)
+
+
+def load_replay(buffer, path: Path) -> int:
+    """Re-add the samples `save_replay` wrote to `path` into `buffer`; returns how many."""
+    from safetensors.torch import load_file
+
+    tensors = load_file(str(path))
+    if not tensors:
+        return 0
+    n = next(iter(tensors.values())).shape[0]
+    buffer.extend(TensorDict(tensors, batch_size=[n]).unflatten_keys("."))
+    return n

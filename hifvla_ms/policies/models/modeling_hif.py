@@ -69,41 +69,43 @@ class VisionEncoder(nn.Module):
 
 
 class HindsightEncoder(nn.Module):
-    """Motion history [B, cams, h, 2, G, G] -> (conditioning vector [B, d], tokens [B, cams*h*4, d]).
+    """Motion history [B, cams, h, 2, G, G] -> (conditioning vector [B, d], motion tokens [B, T, d]).
 
-    A 3x3x3 Conv3d mixes neighbouring steps and cells, a second Conv3d patchifies each step's grid
-    into 2x2 tokens, and a small transformer with a cls token pools them. Kept cheap on purpose:
-    its cost is what hif adds to markov at every query.
+    A 3x3x3 Conv3d mixes neighbouring steps and cells; a second Conv3d patchifies each grid into
+    2 x 2 tokens and, for even h, merges pairs of steps (HiF-VLA's shallow 3D convolutions "reduce
+    temporal redundancy"); a small transformer with a cls token pools the h/2 * 4 tokens per camera.
+    Kept lean on purpose (one position table, no pooling op when the grid divides evenly): its cost
+    is what hif adds to markov at every query.
     """
 
-    SPATIAL = 2  # motion tokens per frame = SPATIAL ** 2
+    SPATIAL = 2  # motion tokens per grid = SPATIAL ** 2
 
     def __init__(self, cfg: HifConfig):
         super().__init__()
         c, d = cfg.hindsight_channels, cfg.dim
         patch = max(cfg.motion_grid // self.SPATIAL, 1)
+        stride_t = 2 if cfg.history % 2 == 0 else 1
+        self.steps = cfg.history // stride_t
         self.conv = nn.Sequential(
             nn.Conv3d(2, c, 3, padding=1),
             nn.GELU(),
-            nn.Conv3d(c, d, (1, patch, patch), stride=(1, patch, patch)),
+            nn.Conv3d(c, d, (stride_t, patch, patch), stride=(stride_t, patch, patch)),
         )
-        self.pool = nn.AdaptiveAvgPool3d((cfg.history, self.SPATIAL, self.SPATIAL))
-        self.time = _param(cfg.history, 1, d)
-        self.space = _param(1, self.SPATIAL**2, d)
-        self.camera = _param(len(cfg.cameras), 1, 1, d)
+        exact = cfg.motion_grid == patch * self.SPATIAL
+        self.pool = None if exact else nn.AdaptiveAvgPool3d((self.steps, self.SPATIAL, self.SPATIAL))
+        # Learned position of every token: camera x time x cell, one table.
+        self.pos = _param(len(cfg.cameras), self.steps * self.SPATIAL**2, d)
         self.cls = _param(1, 1, d)
         self.transformer = _encoder(cfg, cfg.hindsight_layers)
         self.norm = nn.LayerNorm(d)
 
     def forward(self, motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b, cams, h = motion.shape[:3]
-        x = motion.flatten(0, 1).transpose(1, 2)  # [B*cams, 2, h, G, G]
-        x = self.pool(self.conv(x))  # [B*cams, d, h, S, S]
-        x = x.flatten(3).permute(0, 2, 3, 1)  # [B*cams, h, S*S, d]
-        x = x + self.time + self.space
-        x = x.reshape(b, cams, h, -1, x.shape[-1]) + self.camera
-        tokens = x.reshape(b, -1, x.shape[-1])
-        out = self.transformer(torch.cat([self.cls.expand(b, -1, -1), tokens], dim=1))
+        b, cams = motion.shape[:2]
+        x = self.conv(motion.flatten(0, 1).transpose(1, 2))  # [B*cams, d, h', S, S]
+        if self.pool is not None:
+            x = self.pool(x)
+        x = x.flatten(2).transpose(1, 2).unflatten(0, (b, cams)) + self.pos  # [B, cams, h'*S*S, d]
+        out = self.transformer(torch.cat([self.cls.expand(b, -1, -1), x.flatten(1, 2)], dim=1))
         return self.norm(out[:, 0]), out[:, 1:]
 
 
