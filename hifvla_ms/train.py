@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from hifvla_ms.policies.checkpoint import load_checkpoint, load_training_state, save_checkpoint
 from hifvla_ms.policies.models import HifPolicyModel, num_parameters
-from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
 from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
+from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
 
 
 @dataclass

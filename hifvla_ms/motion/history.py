@@ -75,7 +75,9 @@ class MotionHistory:
 
     def reset(self, env_idx: Any = None) -> None:
         """Forget the listed envs' history (all when None); int, index list or boolean mask."""
-        idx = torch.as_tensor(env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._window.device)
+        idx = torch.as_tensor(
+            env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._window.device
+        )
         self._seen[idx] = 0
         window = self._window.clone()  # copy on write: earlier `get` results stay as they were
         window[idx] = 0
