@@ -247,7 +247,6 @@ def run_task(
         timings.motion_s = history.motion_s
         timings.motion_calls = history.motion_calls
         timings.wall_s = time.perf_counter() - t_start
-        history.close()
         env.close()
         close = getattr(policy, "close", None)
         if callable(close):

@@ -23,7 +23,6 @@ same cell. That is HiF-VLA's tensor, so it is ours; see `motion_vectors_to_grid`
 from __future__ import annotations
 
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from fractions import Fraction
 from typing import Any
 
@@ -258,18 +257,13 @@ class StreamingCodecMotion:
         block: int = BLOCK,
         *,
         normalize: bool = True,
-        workers: int = 1,
     ) -> None:
-        if num_envs < 1 or workers < 1:
-            raise ValueError(f"num_envs and workers must be >= 1, got {num_envs}, {workers}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.size = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
         self.num_envs = num_envs
         self.grid = grid_shape(*self.size, block)
         self._streams = [_Stream(codec, *self.size, fps, block, normalize) for _ in range(num_envs)]
-        # The envs' streams are independent and libavcodec/swscale run without the GIL, so a few
-        # threads encode several envs at once. Each stream is only ever touched by one task.
-        workers = min(workers, num_envs)
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="motion") if workers > 1 else None
 
     def step(self, frames: Any) -> np.ndarray:
         """Feed one uint8 RGB frame per env ``[N, H, W, 3]``; get this step's ``[N, 2, Gh, Gw]``."""
@@ -278,20 +272,12 @@ class StreamingCodecMotion:
             raise ValueError(
                 f"frames must have one frame per env: leading dim {self.num_envs}, got {frames.shape[0]}"
             )
-        if self._pool is None:
-            return np.stack([s.push(f) for s, f in zip(self._streams, frames, strict=True)])
-        return np.stack(list(self._pool.map(_Stream.push, self._streams, frames)))
+        return np.stack([s.push(f) for s, f in zip(self._streams, frames, strict=True)])
 
     def reset(self, env_idx: int | Sequence[int] | np.ndarray | None = None) -> None:
         """Restart the streams of `env_idx` (all when None): their next frame is a new I-frame."""
         for i in env_indices(env_idx, self.num_envs):
             self._streams[i].restart()
-
-    def close(self) -> None:
-        """Stop the worker threads (a no-op with one worker); later steps run serially."""
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
 
 
 def reencode_window_motion(

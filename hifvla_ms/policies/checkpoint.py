@@ -187,14 +187,15 @@ def model_inputs(model: HifPolicyModel, td: TensorDictBase) -> TensorDict:
     for key in model.input_keys():
         if key in ("state", "instruction_tokens"):
             continue
-        if key not in td.keys(include_nested=True):
+        value = td.get(key, None)
+        if value is None:
             hint = (
                 " (run HistorySupplier.update(td) before the policy)"
                 if key[0] in ("hindsight", "frames")
                 else ""
             )
             raise KeyError(f"the observation lacks {'/'.join(key)}{hint}")
-        out.set(key, td.get(key))
+        out.set(key, value)
     return out.to(model.action_mean.device)
 
 

@@ -24,14 +24,11 @@ from hifvla_ms.policies.base import PolicyRequirements, episode_starts
 class HistorySupplier:
     """Per-env motion or frame history for N envs, updated one step at a time."""
 
-    def __init__(
-        self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4", workers: int = 1
-    ):
+    def __init__(self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4"):
         self.req = requirements
         self.num_envs = num_envs
         self.h = requirements.history_length
         self.codec = codec
-        self.workers = workers  # codec threads over the envs (see StreamingCodecMotion)
         self.motion_s = 0.0  # time spent in motion extraction since construction
         self.motion_calls = 0
         self._streams: dict[str, StreamingCodecMotion] = {}
@@ -61,7 +58,7 @@ class HistorySupplier:
         t0 = time.perf_counter()
         if cam not in self._streams:
             self._streams[cam] = StreamingCodecMotion(
-                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec, workers=self.workers
+                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec
             )
             grid = self._streams[cam].grid
             self._windows[cam] = MotionHistory(self.num_envs, self.h, grid)
@@ -74,11 +71,6 @@ class HistorySupplier:
         self.motion_s += time.perf_counter() - t0
         self.motion_calls += 1
         return window
-
-    def close(self) -> None:
-        """Stop the codec threads (with `workers` > 1)."""
-        for stream in self._streams.values():
-            stream.close()
 
     def _frame_window(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         # Window of the h frames *before* the current one; at an episode start it is the first
