@@ -161,10 +161,18 @@ def test_live_mode_steps_the_expert():
     )
     try:
         before = live.node_poses()["panda/panda_hand"]
+        assert not live.motion_grid("base").any(), "an episode's first frame has no motion"
+        drawn = 0
         for _ in range(8):
             live.step()
+            # The panel is the camera frame, upscaled, with the arm's motion drawn as arrows.
+            frame = live._td.get(("rgb", "base"))[0].numpy()
+            panel = live._frame("base")
+            assert panel.shape == (256, 256, 3)
+            drawn += bool((panel != np.repeat(np.repeat(frame, 4, axis=0), 4, axis=1)).any())
         assert live.steps == 8
         assert np.abs(live.node_poses()["panda/panda_hand"] - before).max() > 1e-3
         assert "step 8" in live.gui_info.content
+        assert drawn > 0, "the moving arm must produce arrows in some frames"
     finally:
         live.close()

@@ -2,7 +2,9 @@
 
 The env is `hifvla_ms.envs.make_env` (one CPU worker, RGB cameras, env states recorded); each
 step's recorded state is restored into the viewer's own `TaskScene` to read the body poses, so
-the live view and the replay viewer draw exactly the same meshes.
+the live view and the replay viewer draw exactly the same meshes. The camera panels show each
+frame with its hindsight motion as arrows, from a streaming codec fed the frames as they arrive
+(the same vectors the collector stores and the evaluator feeds hif).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import torch
 import viser
 from tensordict import TensorDict
 
+from hifvla_ms.motion import StreamingCodecMotion
 from hifvla_ms.viewer.app import CONTROL_FPS, ServedViewer, task_scene
 from hifvla_ms.viewer.data import ViewerInputError
 from hifvla_ms.viewer.panel import camera_image
@@ -61,6 +64,9 @@ class LiveViewer(ServedViewer):
             ExpertPolicy(task, num_envs=1) if policy == "expert" else RandomPolicy(num_envs=1, seed=seed)
         )
         self.scene = task_scene(task, {})
+        # Live hindsight arrows: one streaming codec per camera, fed every frame as it arrives.
+        self.motion = {cam: StreamingCodecMotion(1, image_size) for cam in cameras}
+        self._grids: dict[str, np.ndarray] = {}
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("+z")
         self._lock = threading.RLock()
@@ -100,7 +106,19 @@ class LiveViewer(ServedViewer):
         td = self.env.reset(TensorDict({"reset_seed": torch.tensor([seed])}, batch_size=[1]))
         self.policy.reset()
         self.steps = 0
+        for stream in self.motion.values():
+            stream.reset()
+        self._observe(td)
         return td
+
+    def _observe(self, td: TensorDict) -> None:
+        """This frame's motion grid per camera (all zeros at an episode's first frame)."""
+        for cam, stream in self.motion.items():
+            self._grids[cam] = stream.step(td.get(("rgb", cam)).cpu().numpy())[0]
+
+    def motion_grid(self, cam: str) -> np.ndarray:
+        """The hindsight grid [2, G, G] of the frame on screen for `cam` (the arrows drawn)."""
+        return self._grids[cam]
 
     def _poses(self) -> np.ndarray:
         state = self._td.get("env_states").to_dict()
@@ -108,7 +126,8 @@ class LiveViewer(ServedViewer):
         return self.scene.current_poses()
 
     def _frame(self, cam: str) -> np.ndarray:
-        return camera_image(self._td.get(("rgb", cam))[0].cpu().numpy(), None, None, 0)
+        frame = self._td.get(("rgb", cam))[0].cpu().numpy()
+        return camera_image(frame[None], self._grids[cam][None], None, 0)
 
     def _draw(self) -> None:
         poses = self._poses()[None]
@@ -136,6 +155,7 @@ class LiveViewer(ServedViewer):
             nxt = td.get("next")
             self._td = nxt
             self.steps += 1
+            self._observe(nxt)
             self._draw()
             if bool(nxt.get("done").any()):
                 self.episodes += 1
