@@ -56,7 +56,15 @@ def test_bad_input_exits_2_with_a_message(tmp_path, capsys, dataset):
     foreign = tmp_path / "foreign.h5"
     with h5py.File(foreign, "w") as f:
         f["x"] = [1]
+    renamed = tmp_path / "renamed"  # a dataset whose env id is not registered (a typo)
+    renamed.mkdir()
+    for src in dataset.glob(f"{TASK}*"):
+        target = renamed / src.name
+        target.write_bytes(src.read_bytes())
+        if src.suffix == ".json":
+            target.write_text(src.read_text().replace(f'"{TASK}"', '"PressButtonInOrder-v1"'))
     cases = {
+        str(renamed): "unknown task id 'PressButtonInOrder-v1'. Did you mean 'PressButtonsInOrder-v1'",
         str(tmp_path / "missing.h5"): "does not exist",
         str(not_hdf5): "not a readable HDF5 file",
         str(foreign): "foreign.json is missing",

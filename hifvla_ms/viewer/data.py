@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 
 from hifvla_ms.data.validate import DatasetError, dataset_files, load_json, open_h5
+from hifvla_ms.envs.registry import UnknownTaskError, check_task_id
 
 FORESIGHT_KEY = "obs/predicted_foresight"
 
@@ -128,6 +129,10 @@ def list_episodes(path: Path | str) -> list[EpisodeRef]:
         env_info = doc["env_info"]
         if "env_id" not in env_info:
             raise ViewerInputError(f"{h5_path.with_suffix('.json')}: env_info has no env_id")
+        try:  # before any scene is built: gym.make would fail later with a bare registry error
+            check_task_id(env_info["env_id"])
+        except UnknownTaskError as exc:
+            raise ViewerInputError(f"{h5_path}: {exc}") from exc
         for ep in doc["episodes"]:
             name = f"traj_{ep['episode_id']}"
             if name not in lengths:
