@@ -4,7 +4,7 @@
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
         [--video K] [--record] [--shard i/k]
-    python -m hifvla_ms.eval compare DIR_A DIR_B
+    python -m hifvla_ms.eval compare DIR_A DIR_B [--metric success|subgoals>=K]
     python -m hifvla_ms.eval merge DIR... --out DIR
 
 A task may name a suite variant as `Task-v1:variant` (e.g. `PressButtonsInOrder-v1:no_cue`).
@@ -328,9 +328,13 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("a", type=Path)
             p.add_argument("b", type=Path)
             p.add_argument("--out", type=Path, help="also write the comparison as JSON here")
+            p.add_argument(
+                "--metric", default="success", help="success (once) | subgoals>=K (at least K subgoals done)"
+            )
             a = p.parse_args(argv[1:])
-            cmp = compare_results(a.a, a.b)
-            print(f"B = {a.b} minus A = {a.a} (success once, paired on shared seeds)")
+            cmp = compare_results(a.a, a.b, metric=a.metric)
+            label = "success once" if a.metric == "success" else a.metric
+            print(f"B = {a.b} minus A = {a.a} ({label}, paired on shared seeds)")
             print(f"{'task':<34} {'n':>4} {'A':>7} {'B':>7} {'B-A':>7} {'95% CI':>18} {'McNemar p':>10}")
             for task, r in [*cmp["tasks"].items(), ("overall", cmp["overall"])]:
                 ci = f"[{r['diff_ci95'][0]:+.3f}, {r['diff_ci95'][1]:+.3f}]"

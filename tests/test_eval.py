@@ -77,6 +77,11 @@ def test_compare_two_runs(expert_and_random, capsys):
     assert cmp["overall"]["mcnemar_p"] < 0.01  # 8 discordant pairs, all one way: p = 2 / 2**8
     assert main(["compare", str(root / "expert"), str(root / "random")]) == 0
     assert "McNemar" in capsys.readouterr().out
+    # Chain progress as the paired outcome: the expert always presses the first button, random never.
+    first = compare_results(root / "expert", root / "random", metric="subgoals>=1")["tasks"][BUTTONS]
+    assert (first["success_a"], first["success_b"], first["only_a"]) == (1.0, 0.0, 2)
+    assert main(["compare", str(root / "expert"), str(root / "random"), "--metric", "subgoals>=0"]) == 1
+    assert "'subgoals>=K' with K >= 1" in capsys.readouterr().err
 
 
 def test_seed_invariance_across_num_envs(tmp_path):

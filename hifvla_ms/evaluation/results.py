@@ -158,10 +158,29 @@ def _timing_samples(run_dir: Path) -> list[float]:
     return json.loads(path.read_text())["policy_call_s"] if path.exists() else []
 
 
-def compare_results(dir_a: Path, dir_b: Path, resamples: int = 10000) -> dict:
-    """Paired comparison of two runs on their shared (task, seed) episodes: B minus A."""
+def episode_outcome(metric: str):
+    """The per-episode bool that `compare` pairs: `success` (success once) or `subgoals>=K`
+    (at least K subgoals done, for chains where few episodes succeed outright)."""
+    if metric == "success":
+        return lambda e: bool(e["success_once"])
+    if metric.startswith("subgoals>="):
+        try:
+            k = int(metric.split(">=", 1)[1])
+        except ValueError:
+            k = 0
+        if k >= 1:
+            return lambda e: int(e.get("num_subgoals", 0)) >= k
+    raise ResultsError(f"--metric must be 'success' or 'subgoals>=K' with K >= 1, got {metric!r}")
+
+
+def compare_results(dir_a: Path, dir_b: Path, resamples: int = 10000, metric: str = "success") -> dict:
+    """Paired comparison of two runs on their shared (task, seed) episodes: B minus A.
+
+    `metric` picks the per-episode outcome (`episode_outcome`); the rates in the result are of it.
+    """
+    outcome = episode_outcome(metric)
     a, b = load_results(dir_a), load_results(dir_b)
-    out = {"a": str(dir_a), "b": str(dir_b), "tasks": {}}
+    out = {"a": str(dir_a), "b": str(dir_b), "metric": metric, "tasks": {}}
     pooled_a, pooled_b = [], []
     for task in sorted(set(a["tasks"]) & set(b["tasks"])):
         ea = {e["seed"]: e for e in a["tasks"][task]["per_episode"]}
@@ -169,8 +188,8 @@ def compare_results(dir_a: Path, dir_b: Path, resamples: int = 10000) -> dict:
         shared = sorted(set(ea) & set(eb))
         if not shared:
             continue
-        sa = np.array([ea[s]["success_once"] for s in shared], bool)
-        sb = np.array([eb[s]["success_once"] for s in shared], bool)
+        sa = np.array([outcome(ea[s]) for s in shared], bool)
+        sb = np.array([outcome(eb[s]) for s in shared], bool)
         pooled_a += sa.tolist()
         pooled_b += sb.tolist()
         out["tasks"][task] = _paired(sa, sb, resamples)
