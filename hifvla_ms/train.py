@@ -251,22 +251,25 @@ def make_dagger(cfg: TrainConfig, model: HifPolicyModel, seed_offset: int = 0):
     from hifvla_ms.envs import make_env
     from hifvla_ms.experts import make_expert
     from hifvla_ms.policies.checkpoint import CheckpointPolicy
+    from hifvla_ms.specs import resolve_task_key
     from hifvla_ms.training.dagger import DaggerCollector
 
     if not cfg.task:
         raise ValueError("--dagger needs --task (the env whose expert labels the visited states)")
+    task_id, task_kwargs = resolve_task_key(cfg.task)  # `Task-v1:variant` as in collect and eval
     mc = model.config
     env = make_env(
-        cfg.task,
+        task_id,
         num_envs=cfg.num_envs,
         backend=cfg.backend,
         obs="rgb",
         cameras=mc.cameras,
         image_size=mc.image_size,
         seed=cfg.seed + 1000 + seed_offset,  # not the demonstration seeds
+        **task_kwargs,
     )
     policy = CheckpointPolicy(model, cfg.num_envs, policy_id=f"dagger:{mc.model}")
-    expert = make_expert(cfg.task, num_envs=cfg.num_envs, device=env.device)
+    expert = make_expert(task_id, num_envs=cfg.num_envs, device=env.device)
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.dagger_buffer_size), batch_size=None)
     return DaggerCollector(env, policy, expert), buffer
 
@@ -296,7 +299,7 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--num-threads", type=int, default=None)
     p.add_argument("--dagger", action="store_true")
-    p.add_argument("--task", default=None)
+    p.add_argument("--task", default=None, help="DAgger env: Task-v1 or Task-v1:variant")
     p.add_argument("--num-envs", type=int, default=2)
     p.add_argument("--dagger-rounds", type=int, default=1)
     p.add_argument("--dagger-steps", type=int, default=100)

@@ -137,7 +137,8 @@ def test_dagger_round_adds_expert_labels_from_policy_states(data, tmp_path):
 
 def test_dagger_resume_keeps_the_replay_buffer(data, tmp_path):
     # Round 1 fills the buffer and the checkpoint saves it; the resumed run's round 2 adds to it.
-    kw = dict(dagger=True, task="PressButtonsInOrder-v1", num_envs=2, steps=2, dagger_steps=2)
+    # The task is a suite variant key, as collect and eval take it.
+    kw = dict(dagger=True, task="PressButtonsInOrder-v1:no_cue", num_envs=2, steps=2, dagger_steps=2)
     kw.update(dagger_frames=2 * 16, log_every=1)
     train(config(tmp_path, "dag", dagger_rounds=1, **kw), dataset=data)
     run = tmp_path / "dag"
