@@ -37,7 +37,8 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def _save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    """Write `tensors` to the safetensors file `path` atomically (a temporary file, then rename)."""
     tmp = path.with_suffix(".tmp")
     save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
     os.replace(tmp, path)
@@ -53,17 +54,17 @@ def save_checkpoint(
     """Write `model` (and, for training runs, the optimizer, trainer state and RNG) to folder `path`."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    _save_tensors(path / "model.safetensors", model.state_dict())
+    save_tensors(path / "model.safetensors", model.state_dict())
     _write_json(
         path / "config.json", {"format": FORMAT, "version": VERSION, "config": model.config.to_dict()}
     )
     _write_json(path / "stats.json", model.stats.to_dict())
     if optimizer is not None:
         tensors, meta = optimizer_to_tensors(optimizer)
-        _save_tensors(path / "optimizer.safetensors", tensors)
+        save_tensors(path / "optimizer.safetensors", tensors)
         training = dict(training or {}, optimizer=meta)
     if rng:
-        _save_tensors(path / "rng.safetensors", rng)
+        save_tensors(path / "rng.safetensors", rng)
     if training is not None:
         _write_json(path / "training.json", training)
     return path
@@ -255,4 +256,5 @@ __all__ = [
     "requirements_of",
     "resolve_checkpoint_dir",
     "save_checkpoint",
+    "save_tensors",
 ]

@@ -22,7 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from hifvla_ms.policies.base import episode_starts
-from hifvla_ms.policies.checkpoint import CheckpointPolicy, model_inputs
+from hifvla_ms.policies.checkpoint import CheckpointPolicy, model_inputs, save_tensors
 from hifvla_ms.policies.history import HistorySupplier
 
 
@@ -151,13 +151,8 @@ def save_replay(buffer, path: Path) -> None:
     our checkpoints load no pickle. Only the contents are kept: on load they are re-added in
     order, which restores the round-robin writer's position; the sampler's RNG is not kept.
     """
-    from safetensors.torch import save_file
-
     samples = buffer[: len(buffer)] if len(buffer) else TensorDict({}, batch_size=[0])
-    flat = samples.flatten_keys(".")
-    tmp = path.with_suffix(".tmp")
-    save_file({k: v.contiguous().cpu() for k, v in flat.items()}, str(tmp))
-    tmp.replace(path)
+    save_tensors(path, dict(samples.flatten_keys(".").items()))
 
 
 def load_replay(buffer, path: Path) -> int:

@@ -85,16 +85,16 @@ class HindsightEncoder(nn.Module):
         c, d = cfg.hindsight_channels, cfg.dim
         patch = max(cfg.motion_grid // self.SPATIAL, 1)
         stride_t = 2 if cfg.history % 2 == 0 else 1
-        self.steps = cfg.history // stride_t
+        steps = cfg.history // stride_t  # tokens per cell along time
         self.conv = nn.Sequential(
             nn.Conv3d(2, c, 3, padding=1),
             nn.GELU(),
             nn.Conv3d(c, d, (stride_t, patch, patch), stride=(stride_t, patch, patch)),
         )
         exact = cfg.motion_grid == patch * self.SPATIAL
-        self.pool = None if exact else nn.AdaptiveAvgPool3d((self.steps, self.SPATIAL, self.SPATIAL))
+        self.pool = None if exact else nn.AdaptiveAvgPool3d((steps, self.SPATIAL, self.SPATIAL))
         # Learned position of every token: camera x time x cell, one table.
-        self.pos = _param(len(cfg.cameras), self.steps * self.SPATIAL**2, d)
+        self.pos = _param(len(cfg.cameras), steps * self.SPATIAL**2, d)
         self.cls = _param(1, 1, d)
         self.transformer = _encoder(cfg, cfg.hindsight_layers)
         self.norm = nn.LayerNorm(d)
