@@ -65,6 +65,16 @@ class CollectConfig:
             )
         if self.policy not in ("expert", "random"):
             raise ValueError(f"--policy must be 'expert' or 'random', got {self.policy!r}")
+        if self.policy == "expert":
+            from hifvla_ms.experts import EXPERTS
+
+            for t in self.tasks:
+                task_id, _ = resolve_task_key(t)
+                if task_id not in EXPERTS:
+                    raise ValueError(
+                        f"no scripted expert for {task_id}; experts exist for {', '.join(sorted(EXPERTS))} "
+                        "(or collect it with --policy random)"
+                    )
 
 
 class SeedSchedule:
@@ -162,8 +172,7 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
         writer.consolidate()  # absorb episodes a killed run left in shards
     attempts_log = writer.attempts()
     kept_seeds = writer.kept_seeds()
-    used = set(kept_seeds) | {a["seed"] for a in attempts_log}
-    schedule = SeedSchedule(cfg.seed, used)
+    schedule = SeedSchedule(cfg.seed, writer.used_seeds())
     env.set_seed_schedule(schedule)
     attempt = max([a["attempt"] for a in attempts_log], default=-1) + 1
     kept = len(kept_seeds)
@@ -207,14 +216,16 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
                         keep = record.succeeded or cfg.keep_failed
                         successes += record.succeeded
                         new_attempts += 1
-                        if keep and kept < cfg.num_episodes:
+                        written = keep and kept < cfg.num_episodes
+                        if written:
                             m0 = time.perf_counter()
                             attach_motion(record, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.motion)
                             motion_s += time.perf_counter() - m0
                             writer.write_episode(record, attempt)
                             kept += 1
                             bar.update(1)
-                        writer.log_attempt(record.seed, attempt, record.succeeded, keep)
+                        dropped = None if written else ("quota" if keep else "failed")
+                        writer.log_attempt(record.seed, attempt, record.succeeded, written, dropped)
                         attempt += 1
                 elapsed = time.perf_counter() - t0
                 bar.set_postfix(
@@ -340,7 +351,14 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     return cfg
 
 
+def short_tasks(summary: dict) -> list[str]:
+    """The tasks of a summary that kept fewer episodes than requested."""
+    return [t["task"] for t in summary["tasks"].values() if t["episodes"] < t["requested"]]
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Exit 0 when every task kept its count, 1 when one fell short (what was kept is written),
+    2 for bad input."""
     cfg = parse_args(argv)
     try:
         summary = collect(cfg)
@@ -352,6 +370,14 @@ def main(argv: list[str] | None = None) -> int:
         f"dataset: {cfg.out}/  (summary: {cfg.out / 'summary.json'}; check it with "
         f"`python -m hifvla_ms.data validate {cfg.out}`)"
     )
+    short = [t for t in short_tasks(summary) if t in cfg.tasks]
+    if short:
+        print(
+            f"error: kept fewer episodes than requested for {', '.join(short)} (the episodes kept are in "
+            f"{cfg.out}); raise max_attempts_factor, check the policy, or continue with --resume",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -14,13 +14,40 @@
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
+import sys
 from pathlib import Path
 
 from hifvla_ms.collect import CollectConfig, collect, format_summary
 from hifvla_ms.data import validate_dataset
 from hifvla_ms.eval import EvalConfig, evaluate
 from hifvla_ms.specs import load_spec
+
+MARKER = ".hifvla-demo.json"  # written into --out by the demo: the folders below are its own
+DEMO_PARTS = ("data", "eval", "train", "eval_hif")
+
+
+def claim_output(out: Path) -> None:
+    """Make `out` the demo's own folder, removing only what an earlier demo run wrote there.
+
+    A folder the demo did not create (no marker) that already holds one of its parts is refused
+    with `FileExistsError`, so `--out` pointed at real data never deletes it.
+    """
+    marker = out / MARKER
+    if marker.exists():
+        for name in json.loads(marker.read_text())["parts"]:
+            if name in DEMO_PARTS and (out / name).exists():
+                shutil.rmtree(out / name)  # the demo always starts from scratch
+        return
+    taken = [name for name in DEMO_PARTS if (out / name).exists()]
+    if taken:
+        raise FileExistsError(
+            f"{out} already holds {', '.join(taken)} that the demo did not write (no {MARKER}); "
+            "choose another --out, or remove them yourself"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({"parts": list(DEMO_PARTS)}) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,8 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     recipe = load_spec("collectors", "default")["collect"]
     data_dir = args.out / "data"
-    if data_dir.exists():
-        shutil.rmtree(data_dir)  # the demo always starts from scratch
+    try:
+        claim_output(args.out)
+    except FileExistsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     cfg = CollectConfig(**{**recipe, "out": data_dir})
     if args.episodes:
         cfg.num_episodes = args.episodes

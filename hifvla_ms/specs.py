@@ -1,7 +1,10 @@
-"""Find the user-editable specs (`tasks/`, `collectors/`, `eval/`) in the checkout or the wheel.
+"""Find the user-editable specs (`tasks/`, `collectors/`, `eval/`) in the package (or the checkout).
 
-A spec argument may be a path (used as is), or a bare name such as `default` that is looked up in
-`./<kind>/` first (the user's working copy) and then in the copies shipped inside the package.
+A spec argument is either a path (it contains a `/` or ends in `.toml`: used as given, relative to
+the current directory), or a bare name such as `default`, which is looked up only among the
+specs shipped with the package (in a checkout these are the repo's own top-level folders, through
+symlinks). A bare name never reads `./<kind>/` of whatever directory the command runs in, so a
+different project's `eval/default.toml` is not picked up by accident; the CLIs print the file used.
 """
 
 from __future__ import annotations
@@ -24,19 +27,21 @@ def find_spec(kind: str, name: str) -> Path:
     if kind not in KINDS:
         raise ValueError(f"spec kind must be one of {KINDS}, got {kind!r}")
     given = Path(name)
-    if given.suffix == ".toml" and given.exists():
-        return given
-    stem = given.stem if given.suffix == ".toml" else given.name
-    candidates = [Path.cwd() / kind / f"{stem}.toml", PACKAGED / kind / f"{stem}.toml"]
-    for c in candidates:
-        if c.exists():
-            return c
-    available = sorted(
-        {p.stem for d in (Path.cwd() / kind, PACKAGED / kind) if d.exists() for p in d.glob("*.toml")}
+    if given.suffix == ".toml" or len(given.parts) > 1:  # a path: exactly that file
+        if given.exists():
+            return given
+        raise FileNotFoundError(f"no {kind} spec file {str(given)!r} (relative to {Path.cwd()})")
+    shipped = PACKAGED / kind / f"{given.name}.toml"
+    if shipped.exists():
+        return shipped
+    available = sorted(p.stem for p in (PACKAGED / kind).glob("*.toml"))
+    local = Path(kind) / f"{given.name}.toml"
+    hint = (
+        f" A {local} exists in the current directory: name it as a path ({local}) to use it."
+        if local.exists()
+        else ""
     )
-    raise FileNotFoundError(
-        f"no {kind} spec {name!r}; looked in {[str(c) for c in candidates]}. Available: {available}"
-    )
+    raise FileNotFoundError(f"no shipped {kind} spec {name!r}; available: {available}.{hint}")
 
 
 def load_spec(kind: str, name: str) -> dict:
@@ -59,9 +64,11 @@ def merge_spec_and_flags(
     values: dict = {}
     if name:
         try:
-            values.update(load_spec(kind, name).get(table, {}))
+            spec = load_spec(kind, name)
         except (FileNotFoundError, ValueError) as exc:
             parser.error(str(exc))
+        print(f"[{parser.prog}] {kind} spec: {spec['_path']}", file=sys.stderr)
+        values.update(spec.get(table, {}))
     unknown = set(values) - fields
     if unknown:
         parser.error(f"{kind} spec {name!r} has unknown keys {sorted(unknown)}; known: {sorted(fields)}")

@@ -5,9 +5,9 @@
         [--no-foresight] [--history-at-input] [--dim 64 --layers 2 ...]
         [--dagger --task T --num-envs K --dagger-rounds R --dagger-steps S --dagger-frames F]
 
-Writes RUN_DIR/log.jsonl (one JSON line per logged step), RUN_DIR/loss.png and RUN_DIR/ckpt/
-(latest checkpoint: weights, config, stats, optimizer and RNG state; see
-`hifvla_ms.policies.checkpoint`). `--resume` continues from RUN_DIR/ckpt with the same step
+Writes RUN_DIR/log.jsonl (one JSON line per logged step), RUN_DIR/loss.png and RUN_DIR/ckpt/<step>/
+(weights, config, stats, optimizer and RNG state) with RUN_DIR/ckpt/last pointing at the newest (see
+`hifvla_ms.policies.checkpoint`). `--resume` continues from RUN_DIR/ckpt/last with the same step
 counter, optimizer and sampler state. The loop in `train()` reads top to bottom: setup, offline
 steps, then DAgger rounds (collect with the current policy, label with the expert, train on a
 mix of offline windows and the replay buffer).
@@ -25,7 +25,13 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from hifvla_ms.policies.checkpoint import load_checkpoint, load_training_state, save_checkpoint
+from hifvla_ms.policies.checkpoint import (
+    has_checkpoint,
+    load_checkpoint,
+    load_training_state,
+    resolve_checkpoint_dir,
+    save_run_checkpoint,
+)
 from hifvla_ms.policies.models import HifPolicyModel, num_parameters
 from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
 from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
@@ -64,7 +70,7 @@ class TrainConfig:
     dagger_frames: int = 256  # env steps collected per round (all envs together)
     dagger_fraction: float = 0.5  # share of each batch drawn from the replay buffer
     dagger_buffer_size: int = 100_000
-    backend: str = "cpu"
+    backend: str = "auto"  # the DAgger env: auto | cpu | gpu, as in collect and eval
 
     @property
     def total_steps(self) -> int:
@@ -145,12 +151,12 @@ def _rng_state(sampler: OfflineBatches) -> dict[str, torch.Tensor]:
 
 
 def train(cfg: TrainConfig, dataset=None) -> Path:
-    """Run `cfg`; return the checkpoint folder (RUN_DIR/ckpt). `dataset` overrides `cfg.data`."""
+    """Run `cfg`; return the last checkpoint folder (RUN_DIR/ckpt/<step>). `dataset` overrides `cfg.data`."""
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     ckpt_dir, log_path = out / "ckpt", out / "log.jsonl"
-    if not cfg.resume and (ckpt_dir / "config.json").exists():
+    if not cfg.resume and has_checkpoint(ckpt_dir):
         raise FileExistsError(
             f"{out} already holds a run; pass --resume to continue it, or choose another --out"
         )
@@ -159,7 +165,7 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     dataset = dataset if dataset is not None else make_dataset(cfg)
 
     # -- model, optimizer, data sampler (restored on --resume) ---------------------------------
-    resuming = cfg.resume and (ckpt_dir / "config.json").exists()
+    resuming = cfg.resume and has_checkpoint(ckpt_dir)
     model = load_checkpoint(ckpt_dir) if resuming else build_model(cfg, dataset)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     keys = model.input_keys() + model.target_keys()
@@ -179,16 +185,28 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     if cfg.dagger:
         # A resumed run's env starts from other seeds than the first run's, so it visits new states.
         dagger, buffer = make_dagger(cfg, model, seed_offset=step)
-        if resuming and (ckpt_dir / REPLAY_FILE).exists():
-            restored = load_replay(buffer, ckpt_dir / REPLAY_FILE)
+        replay = resolve_checkpoint_dir(ckpt_dir) / REPLAY_FILE if resuming else None
+        if replay is not None and replay.exists():
+            restored = load_replay(buffer, replay)
             print(f"resumed the DAgger replay buffer: {restored} samples", file=sys.stderr)
 
+    saved_step = step if resuming else -1
+
     def save() -> None:
+        nonlocal saved_step
+        if saved_step == step:
+            return
         training = {"step": step, "train_config": json.loads(json.dumps(asdict(cfg), default=str))}
-        if buffer is not None:  # before the weights: a checkpoint never points past its buffer
-            ckpt_dir.mkdir(parents=True, exist_ok=True)
-            save_replay(buffer, ckpt_dir / REPLAY_FILE)
-        save_checkpoint(ckpt_dir, model, optimizer, training, _rng_state(offline))
+        save_run_checkpoint(
+            ckpt_dir,
+            step,
+            model,
+            optimizer=optimizer,
+            training=training,
+            rng=_rng_state(offline),
+            extra_files=None if buffer is None else lambda d: save_replay(buffer, d / REPLAY_FILE),
+        )
+        saved_step = step
         plot_losses(log_path, out / "loss.png")
 
     print(
@@ -241,7 +259,7 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     save()
     if dagger is not None:
         dagger.shutdown()
-    return ckpt_dir
+    return resolve_checkpoint_dir(ckpt_dir)
 
 
 def make_dagger(cfg: TrainConfig, model: HifPolicyModel, seed_offset: int = 0):
@@ -304,8 +322,17 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p.add_argument("--dagger-rounds", type=int, default=1)
     p.add_argument("--dagger-steps", type=int, default=100)
     p.add_argument("--dagger-frames", type=int, default=256)
-    p.add_argument("--backend", default="cpu")
+    p.add_argument("--backend", choices=("auto", "cpu", "gpu"), default="auto", help="DAgger env backend")
     a = p.parse_args(argv)
+    if a.dagger:
+        if not a.task:
+            p.error("--dagger needs --task (the env whose expert labels the visited states)")
+        from hifvla_ms.specs import resolve_task_key
+
+        try:
+            resolve_task_key(a.task)
+        except ValueError as exc:  # includes UnknownTaskError, which lists the known ids
+            p.error(str(exc))
     overrides = {
         k: v
         for k, v in dict(
@@ -347,8 +374,16 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit 0 on success, 2 for bad input (unreadable data, an --out that holds a run)."""
+    from hifvla_ms.data.validate import DatasetError
+    from hifvla_ms.policies.checkpoint import CheckpointError
+
     cfg = parse_args(argv)
-    ckpt = train(cfg)
+    try:
+        ckpt = train(cfg)
+    except (DatasetError, CheckpointError, FileExistsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"checkpoint: {ckpt}")
     return 0
 

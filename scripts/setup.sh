@@ -53,19 +53,12 @@ fi
 # --- 2. virtual environment with the package (editable) and the test extra ---
 PY="${PYTHON:-python3}"
 [ -x "$VENV/bin/python" ] || { say "creating $VENV"; "$PY" -m venv "$VENV"; }
-want="$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)"
+want="$(cat pyproject.toml scripts/setup.sh scripts/install_torch.sh | sha256sum | cut -d' ' -f1)"
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
     say "python packages up to date (delete $STAMP to force a reinstall)"
 else
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
-        if have_nvidia; then
-            say "installing torch (CUDA build)"; "$VENV/bin/pip" install -q torch
-        else
-            # The CPU build that lies on this disk; a plain 'torch' would pull a multi-GB CUDA build.
-            say "installing torch==2.13.0 (CPU build)"; "$VENV/bin/pip" install -q torch==2.13.0
-        fi
-    fi
+    bash scripts/install_torch.sh "$VENV"  # the CPU build where there is no GPU; says which
     say "installing hifvla-ms[test] (editable)"
     "$VENV/bin/pip" install -q -e ".[test]"
     echo "$want" > "$STAMP"

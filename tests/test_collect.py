@@ -192,3 +192,19 @@ def test_bad_task_and_flags_are_clear(capsys):
     with pytest.raises(SystemExit):
         parse_args([])
     assert "--recipe" in capsys.readouterr().err
+
+
+def test_episodes_dropped_at_the_quota_stay_collectable(tmp_path):
+    """Two envs finish in the same batch; the second episode is over the quota of 1. The attempts
+    log says so, and a --resume to 2 episodes collects exactly that seed instead of burning it."""
+    task = "PressButtonsInOrder-v1"
+    cfg = dict(tasks=[task], backend="cpu", obs="state", motion="none", seed=0, out=tmp_path)
+    collect(CollectConfig(num_episodes=1, num_envs=2, frames_per_env_per_batch=160, **cfg))  # 160 = max steps
+    log = [json.loads(x) for x in (tmp_path / ".shards" / task / "attempts.jsonl").read_text().splitlines()]
+    rows = sorted((a["seed"], a["kept"], a.get("dropped")) for a in log)
+    assert rows[0] == (0, True, None) and len(rows) >= 2
+    assert all(kept is False and dropped == "quota" for _, kept, dropped in rows[1:]), rows
+    collect(CollectConfig(num_episodes=2, num_envs=1, resume=True, **cfg))  # one env: the next seed wins
+    doc = json.loads((tmp_path / f"{task}.json").read_text())
+    seeds = sorted(e["episode_seed"] for e in doc["episodes"])
+    assert seeds == [0, rows[1][0]], (seeds, rows)

@@ -8,6 +8,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from hifvla_ms.policies.checkpoint import resolve_checkpoint_dir
 from hifvla_ms.train import TrainConfig, make_dagger, parse_args, train
 from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
@@ -38,7 +39,7 @@ def config(tmp_path, name, **kw):
 
 
 def weights(run):
-    return load_file(str(run / "ckpt" / "model.safetensors"))
+    return load_file(str(resolve_checkpoint_dir(run) / "model.safetensors"))
 
 
 def test_loss_decreases(data, tmp_path):
@@ -66,7 +67,8 @@ def test_same_seed_same_weights_and_resume(data, tmp_path):
     assert all(torch.equal(wa[k], wc[k]) for k in wa), "resume must continue exactly"
     steps = [json.loads(x)["step"] for x in (half.out / "log.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4]
-    assert json.loads((half.out / "ckpt" / "training.json").read_text())["step"] == 4
+    assert json.loads((half.out / "ckpt" / "last" / "training.json").read_text())["step"] == 4
+    assert sorted(p.name for p in (half.out / "ckpt").iterdir()) == ["00000002", "00000004", "last"]
 
 
 def test_cli_parses():
@@ -142,11 +144,11 @@ def test_dagger_resume_keeps_the_replay_buffer(data, tmp_path):
     kw.update(dagger_frames=2 * 16, log_every=1)
     train(config(tmp_path, "dag", dagger_rounds=1, **kw), dataset=data)
     run = tmp_path / "dag"
-    saved = load_file(str(run / "ckpt" / "replay.safetensors"))
+    saved = load_file(str(run / "ckpt" / "last" / "replay.safetensors"))
     assert saved["actions"].shape == (18, 8, 7) and saved["hindsight.base"].shape == (18, 4, 2, 4, 4)
     train(config(tmp_path, "dag", dagger_rounds=2, resume=True, **kw), dataset=data)
     rounds = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if "dagger_round" in x]
     assert [(r["step"], r["added"], r["buffer"]) for r in rounds] == [(2, 18, 18), (4, 18, 36)]
-    resaved = load_file(str(run / "ckpt" / "replay.safetensors"))
+    resaved = load_file(str(run / "ckpt" / "last" / "replay.safetensors"))
     assert resaved["actions"].shape[0] == 36
     assert torch.equal(resaved["actions"][:18], saved["actions"])

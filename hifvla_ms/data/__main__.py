@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("command", choices=("inspect", "validate", "repair"))
     parser.add_argument("path", type=Path, help="a <task>.h5 file or a collection folder")
     args = parser.parse_args(argv)
+    if not args.path.exists():
+        parser.error(f"{args.path} does not exist (give a <task>.h5 file or a collection folder)")
     try:
         if args.command == "inspect":
             print(inspect_dataset(args.path))

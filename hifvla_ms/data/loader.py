@@ -93,6 +93,12 @@ class WindowDataset(Dataset):
                     raise DatasetError(
                         f"{h5_path}:{g.name} lacks {missing}; collect with --obs rgb and a --motion method"
                     )
+                missing_state = [k for k in STATE_KEYS if k not in g]
+                if missing_state:  # dropping them would silently change what each state column means
+                    raise DatasetError(
+                        f"{h5_path}:{g.name} lacks the state key(s) {missing_state} (the state is "
+                        f"{' + '.join(STATE_KEYS)}); collect with --obs rgb, which records them"
+                    )
                 instruction = ep.get("instruction") or str(g.attrs.get("instruction", task))
                 if instruction not in self.instructions:
                     self.instructions.append(instruction)
@@ -101,11 +107,7 @@ class WindowDataset(Dataset):
                         rgb={c: np.asarray(g[f"obs/sensor_data/{c}/rgb"]) for c in self.cameras},
                         motion={c: np.asarray(g[f"obs/motion/{c}"], np.float32) for c in self.cameras},
                         state=np.concatenate(
-                            [
-                                np.asarray(g[k], np.float32).reshape(len(actions) + 1, -1)
-                                for k in STATE_KEYS
-                                if k in g
-                            ],
+                            [np.asarray(g[k], np.float32).reshape(len(actions) + 1, -1) for k in STATE_KEYS],
                             axis=1,
                         ),
                         actions=actions,

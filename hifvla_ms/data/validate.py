@@ -9,7 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from hifvla_ms.data.writer import FORMAT_NAME, SHARD_DIR, DatasetWriter
+from hifvla_ms.data.writer import COMMIT_FILE, FORMAT_NAME, QUARANTINE_DIR, SHARD_DIR, DatasetWriter
 
 
 class DatasetError(ValueError):
@@ -55,7 +55,10 @@ def open_h5(path: Path) -> h5py.File:
 def load_json(h5_path: Path) -> dict:
     json_path = h5_path.with_suffix(".json")
     if not json_path.exists():
-        raise DatasetError(f"{json_path} is missing: every <task>.h5 needs the <task>.json written beside it")
+        raise DatasetError(
+            f"{json_path} is missing: every <task>.h5 needs the <task>.json written beside it (if "
+            f"hifvla_ms.collect wrote it, `python -m hifvla_ms.data repair {h5_path.parent}` restores it)"
+        )
     try:
         doc = json.loads(json_path.read_text())
     except json.JSONDecodeError as exc:
@@ -155,6 +158,16 @@ def validate_file(h5_path: Path) -> tuple[list[str], list[str]]:
             f"{h5_path.name}: {len(pending)} finished episode(s) not yet consolidated in {shard_dir}; "
             f"run `python -m hifvla_ms.data repair {h5_path.parent}` or collect with --resume"
         )
+    if (shard_dir / COMMIT_FILE).exists():
+        problems.append(
+            f"{h5_path.name}: a consolidation was interrupted between its renames; run "
+            f"`python -m hifvla_ms.data repair {h5_path.parent}` to finish it"
+        )
+    if (shard_dir / QUARANTINE_DIR).exists():
+        warnings.append(
+            f"{h5_path.name}: unreadable shard(s) were moved to {shard_dir / QUARANTINE_DIR} "
+            "(see reasons.jsonl there); nothing was deleted"
+        )
     return problems, warnings
 
 
@@ -213,6 +226,8 @@ def repair_dataset(path: Path) -> list[str]:
     report = []
     for task in sorted(tasks):
         h5_path, json_path = root / f"{task}.h5", root / f"{task}.json"
+        if DatasetWriter(root, task, {}, name=task).recover():
+            report.append(f"{task}: finished a consolidation that was interrupted between its renames")
         lost = 0
         if h5_path.exists():
             try:
@@ -230,8 +245,14 @@ def repair_dataset(path: Path) -> list[str]:
             if _json_ok(candidate):
                 env_info = json.loads(candidate.read_text())["env_info"]
                 break
-        n = DatasetWriter(root, task, env_info).consolidate()
+        writer = DatasetWriter(root, task, env_info, name=task)
+        n = writer.consolidate()
         msg = f"{task}: {n} episodes in {h5_path.name}"
+        if writer.quarantined():
+            msg += (
+                f"; {len(writer.quarantined())} unreadable shard(s) kept in "
+                f"{writer.shard_dir / QUARANTINE_DIR} (reasons.jsonl says why)"
+            )
         if lost:
             msg += (
                 f" ({'an unknown number of' if lost < 0 else lost} episode(s) in the corrupt file were lost)"

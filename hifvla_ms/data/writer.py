@@ -4,13 +4,21 @@ Durability model:
 1. Each finished episode is first written to its own shard, `DIR/.shards/<task>/seed_<seed>.h5`:
    written to a temporary name, fsynced, then renamed. A rename is atomic, so a shard either
    exists complete or not at all: once `write_episode` returns, the episode survives `kill -9`.
-   Every finished attempt (kept or not) is also appended to `attempts.jsonl` (fsynced), which is
-   how `--resume` avoids re-using a seed.
+   Every finished attempt (kept or not, with why it was dropped) is also appended to
+   `attempts.jsonl` (fsynced), which is how `--resume` avoids re-using a seed; an episode dropped
+   only because the requested count was already reached leaves its seed collectable.
 2. `consolidate()` builds `<task>.h5` / `<task>.json` from the previous consolidated file plus the
-   new shards into temporary files, renames them over the old ones, and only then deletes the
-   shards it absorbed. A crash at any point leaves either the old or the new file, plus shards
-   that the next `consolidate()` (run by `--resume` or `python -m hifvla_ms.data repair DIR`)
-   absorbs, skipping seeds already present.
+   new shards into temporary files, then commits them as one step: it writes (fsynced) a journal
+   `.shards/<task>/consolidate.commit` naming both temporary files, renames the two into place,
+   removes the journal, and only then deletes the shards it absorbed. A crash before the journal
+   leaves the old pair; a crash after it (even between the two renames) is rolled forward by the
+   next `consolidate()` (run by `--resume` or `python -m hifvla_ms.data repair DIR`), which
+   finishes the renames before reading anything. Either way the shards are still there and are
+   absorbed, skipping seeds already present.
+3. Nothing is ever deleted because of an error: a shard that cannot be read (a lock conflict,
+   EMFILE, NFS, a damaged file) is moved to `.shards/<task>/quarantine/` with the reason appended
+   to `quarantine/reasons.jsonl`, and `consolidate()` reports it. Only shards whose episodes are
+   durably in the consolidated file are removed.
 
 HDF5 itself is not crash-safe under concurrent writes, which is why the big file is never
 appended to in place.
@@ -20,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -31,6 +40,19 @@ from hifvla_ms.data.episode import EpisodeRecord
 FORMAT_NAME = "hifvla-ms"
 FORMAT_VERSION = 1
 SHARD_DIR = ".shards"
+QUARANTINE_DIR = "quarantine"
+COMMIT_FILE = "consolidate.commit"
+
+# Tests set this to a function of a point name ("before_commit", "between_renames") that raises
+# to simulate a crash there; it is None in normal use.
+FAULT_HOOK = None
+
+
+def _fault_point(name: str) -> None:
+    if FAULT_HOOK is not None:
+        FAULT_HOOK(name)
+
+
 RGB_COMPRESSION = dict(compression="gzip", compression_opts=4)
 
 
@@ -121,8 +143,16 @@ class DatasetWriter:
         _durable_replace(tmp, final)
         return final
 
-    def log_attempt(self, seed: int, attempt: int, success: bool, kept: bool) -> None:
-        line = json.dumps(dict(seed=seed, attempt=attempt, success=success, kept=kept, time=time.time()))
+    def log_attempt(
+        self, seed: int, attempt: int, success: bool, kept: bool, dropped: str | None = None
+    ) -> None:
+        """Append one finished attempt; `dropped` says why an episode was not kept ("failed": the
+        keep rule refused it; "quota": it would have been kept but the requested count was reached,
+        so its seed stays collectable by a later `--resume` with a larger count)."""
+        row = dict(seed=seed, attempt=attempt, success=success, kept=kept, time=time.time())
+        if not kept:
+            row["dropped"] = dropped or "failed"
+        line = json.dumps(row)
         with open(self.attempts_path, "a") as fh:
             fh.write(line + "\n")
             fh.flush()
@@ -140,8 +170,15 @@ class DatasetWriter:
                 continue
         return rows
 
+    def used_seeds(self) -> set[int]:
+        """Seeds a `--resume` must not reset again: kept episodes and attempts the keep rule refused
+        (not those dropped at the quota, which a larger count may still collect)."""
+        tried = {a["seed"] for a in self.attempts() if a.get("dropped") != "quota"}
+        return tried | set(self.kept_seeds())
+
     # -- consolidation ------------------------------------------------------------------------------
     def consolidated_seeds(self) -> list[int]:
+        self.recover()
         if not self.json_path.exists():
             return []
         return [e["episode_seed"] for e in json.loads(self.json_path.read_text())["episodes"]]
@@ -154,15 +191,56 @@ class DatasetWriter:
         shards = [int(p.stem.split("_")[1]) for p in self.pending_shards()]
         return sorted(set(self.consolidated_seeds()) | set(shards))
 
+    def quarantine(self, path: Path, reason: str) -> Path:
+        """Move `path` aside to `.shards/<task>/quarantine/` and record why; never delete it."""
+        qdir = self.shard_dir / QUARANTINE_DIR
+        qdir.mkdir(exist_ok=True)
+        dest = qdir / path.name
+        n = 1
+        while dest.exists():
+            dest, n = qdir / f"{path.name}.{n}", n + 1
+        os.replace(path, dest)
+        line = json.dumps(dict(file=dest.name, original=str(path), reason=reason, time=time.time()))
+        with open(qdir / "reasons.jsonl", "a") as fh:
+            fh.write(line + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        _fsync_dir(qdir)
+        return dest
+
+    def quarantined(self) -> list[dict]:
+        """The `reasons.jsonl` rows of shards moved aside so far."""
+        log = self.shard_dir / QUARANTINE_DIR / "reasons.jsonl"
+        return [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
+
+    def recover(self) -> bool:
+        """Finish a consolidation that crashed after its commit journal was written; True if it did."""
+        journal = self.shard_dir / COMMIT_FILE
+        if not journal.exists():
+            return False
+        try:
+            pairs = json.loads(journal.read_text())["renames"]
+        except (json.JSONDecodeError, KeyError):
+            journal.unlink()  # torn before its fsync: the commit never happened, the old pair is intact
+            return False
+        for tmp, final in pairs:
+            if (self.out_dir / tmp).exists():
+                _durable_replace(self.out_dir / tmp, self.out_dir / final)
+        journal.unlink()
+        _fsync_dir(self.shard_dir)
+        return True
+
     def consolidate(self) -> int:
         """Merge the consolidated file and pending shards into a new `<task>.h5`; return #episodes."""
+        self.recover()
         shards = []
         for path in self.pending_shards():
             try:
                 with h5py.File(path, "r") as f:
                     shards.append((int(f.attrs["attempt"]), path))
-            except OSError:
-                path.unlink()  # never renamed into place complete: cannot happen, but never absorb garbage
+            except (OSError, KeyError) as exc:
+                dest = self.quarantine(path, f"{exc.__class__.__name__}: {exc}")
+                print(f"warning: could not read shard {path} ({exc}); moved it to {dest}", file=sys.stderr)
         shards.sort()
         tmp_h5 = self.h5_path.with_suffix(".h5.tmp")
         episodes: list[dict] = []
@@ -193,8 +271,26 @@ class DatasetWriter:
         )
         tmp_json = self.json_path.with_suffix(".json.tmp")
         tmp_json.write_text(json.dumps(doc, indent=1))
+        for tmp in (tmp_h5, tmp_json):
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        _fault_point("before_commit")
+        journal = self.shard_dir / COMMIT_FILE
+        renames = [
+            [str(t.relative_to(self.out_dir)), str(f.relative_to(self.out_dir))]
+            for t, f in ((tmp_h5, self.h5_path), (tmp_json, self.json_path))
+        ]
+        with open(journal.with_suffix(".tmp"), "w") as fh:
+            fh.write(json.dumps(dict(renames=renames)))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(journal.with_suffix(".tmp"), journal)
+        _fsync_dir(self.shard_dir)
         _durable_replace(tmp_h5, self.h5_path)
+        _fault_point("between_renames")
         _durable_replace(tmp_json, self.json_path)
+        journal.unlink()
+        _fsync_dir(self.shard_dir)
         for _, path in shards:
             path.unlink(missing_ok=True)
         return len(episodes)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import importlib.util
 
 
@@ -31,16 +30,40 @@ def known_task_ids() -> list[str]:
     return ours + sorted(k for k in _register_all() if k not in ours)
 
 
+def edit_distance(a: str, b: str) -> int:
+    """Levenshtein distance (case-insensitive). difflib's ratio favours shared short suffixes
+    ("-v1"), so "Bogus-v1" looked like "PushT-v1"; edit distance among our ids does not."""
+    a, b = a.lower(), b.lower()
+    row = list(range(len(b) + 1))
+    for i, ca in enumerate(a, 1):
+        prev, row[0] = row[0], i
+        for j, cb in enumerate(b, 1):
+            prev, row[j] = row[j], min(row[j] + 1, row[j - 1] + 1, prev + (ca != cb))
+    return row[-1]
+
+
+def suggest_task_ids(task_id: str, ours: list[str], others: list[str]) -> list[str]:
+    """Close ids for a typo: ours within a quarter of the id's length (at least 2 edits), else
+    ManiSkill's within 2 edits; nearest first."""
+    for pool, limit in ((ours, max(2, len(task_id) // 4)), (others, 2)):
+        scored = sorted((edit_distance(task_id, k), k) for k in pool)
+        close = [k for d, k in scored if d <= limit][:3]
+        if close:
+            return close
+    return []
+
+
 def check_task_id(task_id: str) -> None:
-    """Raise `UnknownTaskError` naming the known ids (and the closest match) if `task_id` is unknown."""
+    """Raise `UnknownTaskError` listing our ids first (and the closest ones) if `task_id` is unknown."""
     known = known_task_ids()
     if task_id in known:
         return
-    close = difflib.get_close_matches(task_id, known, n=3)
-    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
     ours = our_task_ids()
+    others = [k for k in known if k not in ours]
+    close = suggest_task_ids(task_id, ours, others)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
     raise UnknownTaskError(
         f"unknown task id {task_id!r}.{hint}\n"
         f"  hifvla-ms tasks: {', '.join(ours) if ours else '(none registered)'}\n"
-        f"  ManiSkill tasks: {', '.join(k for k in known if k not in ours)}"
+        f"  ManiSkill tasks: {', '.join(others)}"
     )

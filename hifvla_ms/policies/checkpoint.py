@@ -8,12 +8,20 @@ Checkpoint layout (a folder; readable without this code, no pickle anywhere):
   optimizer.safetensors  (training runs) optimizer tensors, key "state.<param>.<name>"
   training.json          (training runs) step, optimizer param_groups, trainer config
   rng.safetensors        (training runs) torch RNG states as uint8 tensors, for exact resumes
+
+A training run keeps its checkpoints as `RUN/ckpt/<step>/` (8-digit step) and a symlink
+`RUN/ckpt/last` to the newest, as LeRobot's `checkpoints/<step>/` + `checkpoints/last`: each
+folder is written whole under a temporary name, fsynced and renamed, and only then is `last`
+switched (a new link renamed over the old one), so a crash mid-save never pairs new weights with
+an old `training.json` or optimizer state. `RUN`, `RUN/ckpt` and `RUN/ckpt/last` all load; so does
+the older layout with the files directly in `RUN/ckpt/`.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import torch
@@ -24,6 +32,7 @@ from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
 from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats, tokenize
 
 FORMAT, VERSION = "hifvla-ms/policy", 1
+LAST = "last"  # RUN/ckpt/last -> RUN/ckpt/<step>
 ENV_STATE_KEYS = (("agent", "qpos"), ("agent", "qvel"), ("extra", "tcp_pose"))  # loader STATE_KEYS order
 
 
@@ -70,13 +79,61 @@ def save_checkpoint(
     return path
 
 
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save_run_checkpoint(root: str | Path, step: int, model: HifPolicyModel, **kwargs) -> Path:
+    """Write `root/<step>/` whole (see the module docstring), then point `root/last` at it.
+
+    `kwargs` go to `save_checkpoint`; `extra_files`, a function of the folder being written, adds
+    more files to it first (the DAgger replay buffer). Returns the new step folder.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    final, tmp = root / f"{step:08d}", root / f".{step:08d}.tmp"
+    if (root / LAST).is_symlink() and os.readlink(root / LAST) == final.name:
+        raise FileExistsError(f"{final} is already the last checkpoint of this run")
+    for stale in (tmp, final):  # a save that crashed before `last` pointed at it: never referenced
+        if stale.exists():
+            shutil.rmtree(stale)
+    tmp.mkdir()
+    extra_files = kwargs.pop("extra_files", None)
+    if extra_files is not None:
+        extra_files(tmp)
+    save_checkpoint(tmp, model, **kwargs)
+    for f in tmp.iterdir():
+        _fsync(f)
+    _fsync(tmp)
+    os.replace(tmp, final)
+    link = root / f".{LAST}.tmp"
+    link.unlink(missing_ok=True)
+    os.symlink(final.name, link)
+    os.replace(link, root / LAST)  # the switch: atomic on POSIX
+    _fsync(root)
+    return final
+
+
+def has_checkpoint(path: str | Path) -> bool:
+    """Whether `path` (a run's `ckpt/` folder) already holds a checkpoint, in either layout."""
+    path = Path(path)
+    return (path / LAST).exists() or (path / "config.json").exists()
+
+
 def resolve_checkpoint_dir(path: str | Path) -> Path:
-    """A checkpoint folder from a folder, a run folder (with `ckpt/`) or a file inside a checkpoint."""
+    """A checkpoint folder from a folder, a run folder (with `ckpt/`), a run's `ckpt/` (follows
+    `last`) or a file inside a checkpoint."""
     path = Path(path)
     if path.is_file():
         path = path.parent
-    if not (path / "config.json").exists() and (path / "ckpt" / "config.json").exists():
+    if not (path / "config.json").exists() and has_checkpoint(path / "ckpt"):
         path = path / "ckpt"
+    if (path / LAST).exists():
+        path = (path / LAST).resolve()
     if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
         raise CheckpointError(f"{path} is not a policy checkpoint (needs config.json and model.safetensors)")
     return path
@@ -254,7 +311,9 @@ __all__ = [
     "load_training_state",
     "model_inputs",
     "requirements_of",
+    "has_checkpoint",
     "resolve_checkpoint_dir",
     "save_checkpoint",
+    "save_run_checkpoint",
     "save_tensors",
 ]
