@@ -23,11 +23,10 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from hifvla_ms.envs.sim import ManiSkillSim, Readout, SimConfig
+from hifvla_ms.envs.sim import STEP_ONLY_KEYS, ManiSkillSim, Readout, SimConfig
 from hifvla_ms.envs.workers import CpuWorkerPool
 
 BACKENDS = ("auto", "cpu", "gpu")
-_STEP_ONLY = (("reward",), ("terminated",), ("truncated",))
 
 
 class BackendUnavailableError(RuntimeError):
@@ -128,7 +127,7 @@ class ManiSkillEnv(EnvBase):
         readout = self.sim.reset(seeds, idx)
         self._instructions = self.sim.instructions
         out = self._to_tensordict(readout)
-        for key in _STEP_ONLY:  # ManiSkill's reset has no reward/terminated: EnvBase fills done flags
+        for key in STEP_ONLY_KEYS:  # ManiSkill's reset has no reward/terminated: EnvBase fills done flags
             out.pop(key, None)
         zeros = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         out.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone()})

@@ -26,6 +26,7 @@ import torch
 Readout = dict[tuple[str, ...], torch.Tensor]
 
 OBS_MODES = ("rgb", "state")  # our names are ManiSkill's obs_mode names
+STEP_ONLY_KEYS = (("reward",), ("terminated",), ("truncated",))  # read-out keys that only a step has
 
 
 @dataclass
@@ -89,17 +90,20 @@ def resolve_cameras(env, cameras: tuple[str, ...]) -> dict[str, str]:
 class ManiSkillSim:
     """A ManiSkill env with explicit per-env seeds, read out as `Readout` dicts."""
 
-    def __init__(self, cfg: SimConfig):
+    def __init__(self, cfg: SimConfig, env=None):
+        """Build the env `cfg` describes, or wrap `env` if given (an already built env with the same
+        API, e.g. the tests' batched GPU stand-in)."""
         from mani_skill.utils import common
 
         self._common = common
         self.cfg = cfg
-        self.env = build_maniskill_env(cfg)
+        self.env = build_maniskill_env(cfg) if env is None else env
         self.base = self.env.unwrapped
         self.num_envs = self.base.num_envs
         self.device = self.base.device
         self.cameras = resolve_cameras(self.env, cfg.cameras) if cfg.obs == "rgb" else {}
         self.seeds = np.zeros(self.num_envs, dtype=np.int64)
+        self._last: Readout | None = None  # the latest read-out, for resets that reset nothing
         space = self.base.single_action_space
         self.action_low = np.asarray(space.low, dtype=np.float32)
         self.action_high = np.asarray(space.high, dtype=np.float32)
@@ -119,7 +123,11 @@ class ManiSkillSim:
         """Reset the sub-envs `env_idx` (all if None) with the given episode seeds."""
         if env_idx is None:
             env_idx = np.arange(self.num_envs)
-        env_idx = np.asarray(env_idx, dtype=np.int64)
+        env_idx = np.asarray(env_idx, dtype=np.int64).reshape(-1)
+        if len(env_idx) == 0 and self._last is not None:
+            # Nothing to reset (an all-False "_reset" mask): ManiSkill fails on an empty env_idx,
+            # the CPU workers report their last observation, and so do we.
+            return {k: v.clone() for k, v in self._last.items() if k not in STEP_ONLY_KEYS}
         self.seeds[env_idx] = np.asarray(seeds, dtype=np.int64)
         options = {}
         if len(env_idx) < self.num_envs:
@@ -153,7 +161,9 @@ class ManiSkillSim:
             out[("observation",)] = flat.to(torch.float32).reshape(n, -1)
             _flatten_into(out, proprio, ())
             for name, sensor in self.cameras.items():
-                out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev)
+                # On physx_cuda the camera output is a view of SAPIEN's picture buffer, overwritten by
+                # the next render ("make a copy if needed"), and `.to(same device)` does not copy.
+                out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev, copy=True)
         for key, value in info.items():
             if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == n:
                 out[("info", key)] = value.to(dev)
@@ -164,6 +174,7 @@ class ManiSkillSim:
         if self.cfg.record_env_states:
             _flatten_into(out, self.base.get_state_dict(), ("env_states",))
         out[("episode_seed",)] = torch.as_tensor(self.seeds, device=dev)
+        self._last = out
         return out
 
 

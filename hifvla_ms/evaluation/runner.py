@@ -137,19 +137,19 @@ def run_task(
     t_start = time.perf_counter()
 
     def start(idx: list[int], td: TensorDict | None) -> TensorDict:
-        seeds = torch.zeros(n, dtype=torch.int64)
+        seeds = torch.zeros(n, dtype=torch.int64, device=env.device)  # built on the env's device: TorchRL
         for i in idx:
             seed_index, seed = queue.popleft()
             slots[i] = EpisodeResult(task=task_id, seed_index=seed_index, seed=seed)
             seeds[i] = seed
-        mask = torch.zeros(n, 1, dtype=torch.bool)
+        mask = torch.zeros(n, 1, dtype=torch.bool, device=env.device)  # merges resets with `where`
         mask[idx] = True
-        base = td if td is not None else TensorDict({}, batch_size=[n])
+        base = td if td is not None else TensorDict({}, batch_size=[n], device=env.device)
         out = env.reset(base.set("_reset", mask).set("reset_seed", seeds))
         for i in idx:
             slots[i].instruction = str(env.instructions[i])
             if slots[i].seed_index in video_indices:
-                frames[slots[i].seed_index] = [annotate_frame(out["rgb", cams[0]][i].numpy(), slots[i])]
+                frames[slots[i].seed_index] = [annotate_frame(out["rgb", cams[0]][i].cpu().numpy(), slots[i])]
         return out
 
     def finish(i: int, reason: str, detail: str = "") -> None:
@@ -177,7 +177,7 @@ def run_task(
             except Exception as exc:  # a dead server, a timeout, a broken model: end running episodes
                 for i in np.flatnonzero(active.numpy()):
                     finish(int(i), "policy_error", f"{type(exc).__name__}: {exc}")
-                td.set("action", torch.zeros(n, *env.action_spec.shape[1:]))
+                td.set("action", torch.zeros(n, *env.action_spec.shape[1:], device=env.device))
             else:
                 if policy.last_query_count:
                     calls += 1
@@ -188,13 +188,17 @@ def run_task(
             for i in np.flatnonzero((bad & active).numpy()):
                 finish(int(i), "policy_error", _describe_bad(action, int(i), env.action_spec.shape[-1]))
             if bad.any():  # the simulator never sees a bad action
-                clean = torch.zeros(n, env.action_spec.shape[-1])
-                ok = ~bad
+                device = action.device if isinstance(action, torch.Tensor) else env.device
+                clean = torch.zeros(n, env.action_spec.shape[-1], device=device)
+                ok = (~bad).to(device)
                 if action.shape[:2] == clean.shape:
                     clean[ok] = action[ok].float()
-                td.set("action", clean)
+                td.set("action", clean.to(env.device))
             if not any(s is not None for s in slots):
-                break
+                if not queue:
+                    break
+                td = start(list(range(min(n, len(queue)))), td)  # every env ended at once (policy error)
+                continue
             td_out = env.step(td)
             timings.env_steps += int(active.sum())
             nxt = td_out["next"]
@@ -217,10 +221,10 @@ def run_task(
                 at_horizon = bool(nxt["truncated"][i])
                 end = failed or at_horizon
                 if res.seed_index in frames:
-                    frames[res.seed_index].append(annotate_frame(nxt["rgb", cams[0]][i].numpy(), res))
+                    frames[res.seed_index].append(annotate_frame(nxt["rgb", cams[0]][i].cpu().numpy(), res))
                 if record:
                     for cam, pred in getattr(policy, "last_foresight_by_camera", {}).items():
-                        foresight[i].setdefault(cam, []).append(pred[i].numpy().copy())
+                        foresight[i].setdefault(cam, []).append(pred[i].cpu().numpy().copy())
                     rec = builders[i].add(td_out[i], end=end)
                     if rec is not None:
                         for cam, rows in foresight[i].items():  # T rows (one per action) + the last again
@@ -256,10 +260,10 @@ def run_task(
 
 
 def _bad_actions(action, n: int, dim: int) -> torch.Tensor:
-    """bool [n]: envs whose action is missing, of the wrong shape, or not finite."""
+    """bool [n] on the CPU: envs whose action is missing, of the wrong shape, or not finite."""
     if not isinstance(action, torch.Tensor) or action.shape != (n, dim):
         return torch.ones(n, dtype=torch.bool)
-    return ~torch.isfinite(action.float()).all(-1)
+    return (~torch.isfinite(action.float()).all(-1)).cpu()  # on the CPU, with the bookkeeping
 
 
 def _describe_bad(action, i: int, dim: int) -> str:
