@@ -122,3 +122,18 @@ def test_bad_arguments():
         make_env(TASK, backend="tpu")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         make_env(TASK, num_envs=0, backend="cpu")
+
+
+def test_only_the_requested_cameras_are_built_and_rendered():
+    from hifvla_ms.envs.sim import ManiSkillSim, SimConfig
+
+    sim = ManiSkillSim(SimConfig("PressButtonsInOrder-v1", obs="rgb", cameras=("hand",), image_size=32))
+    try:
+        assert list(sim.base._sensors) == ["hand"]  # the base camera was never built
+        out = sim.reset(np.array([0]))
+        assert [k for k in out if k[0] == "rgb"] == [("rgb", "hand")]
+        assert out["rgb", "hand"].shape == (1, 32, 32, 3)
+    finally:
+        sim.close()
+    with pytest.raises(ValueError, match=r"its cameras are \['base', 'hand'\]"):
+        ManiSkillSim(SimConfig("PressButtonsInOrder-v1", obs="rgb", cameras=("wrist",), image_size=32))

@@ -64,11 +64,26 @@ def build_maniskill_env(cfg: SimConfig):
         sensor_configs=dict(width=cfg.image_size, height=cfg.image_size),
         **cfg.env_kwargs,
     )
+    if cfg.obs == "rgb" and "obs_cameras" not in cfg.env_kwargs and _selects_cameras(cfg.task_id):
+        # Build only the requested cameras: every built camera is rendered at every step, and on
+        # lavapipe a render is most of an env step. ManiSkill has no option to skip a sensor, so
+        # our tasks take `obs_cameras=`; ManiSkill's own tasks keep their (usually single) camera.
+        kwargs["obs_cameras"] = tuple(cfg.cameras)
     if cfg.control_mode is not None:
         kwargs["control_mode"] = cfg.control_mode
     if cfg.max_episode_steps is not None:
         kwargs["max_episode_steps"] = cfg.max_episode_steps
     return gym.make(cfg.task_id, **kwargs)
+
+
+def _selects_cameras(task_id: str) -> bool:
+    """Whether the task takes `obs_cameras=` (our `SubgoalTask`s do)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from hifvla_ms.envs.tasks.base import SubgoalTask
+
+    spec = REGISTERED_ENVS.get(task_id)
+    return spec is not None and issubclass(spec.cls, SubgoalTask)
 
 
 def resolve_cameras(env, cameras: tuple[str, ...]) -> dict[str, str]:

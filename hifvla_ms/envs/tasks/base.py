@@ -45,6 +45,7 @@ All task code must be batched over envs (``physx_cuda`` runs N envs in one proce
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from enum import IntEnum
 from typing import Any, ClassVar
 
@@ -105,9 +106,26 @@ class SubgoalTask(BaseEnv):
     BASE_CAMERA_TARGET: ClassVar[tuple[float, float, float]] = (-0.1, 0.0, 0.05)  # m
     BASE_CAMERA_FOV_RAD: ClassVar[float] = 1.0
     HAND_CAMERA_FOV_RAD: ClassVar[float] = np.pi / 2
+    CAMERA_NAMES: ClassVar[tuple[str, ...]] = ("base", "hand")  # the observation cameras, see `obs_cameras`
 
-    def __init__(self, *args, robot_uids: str = "panda", robot_init_qpos_noise: float = 0.02, **kwargs):
+    def __init__(
+        self,
+        *args,
+        robot_uids: str = "panda",
+        robot_init_qpos_noise: float = 0.02,
+        obs_cameras: Sequence[str] | None = None,
+        **kwargs,
+    ):
+        """`obs_cameras`: build (and so render) only these observation cameras; None builds all of
+        `CAMERA_NAMES`. A camera that is not built costs nothing per step."""
         self.robot_init_qpos_noise = robot_init_qpos_noise
+        if obs_cameras is not None:
+            unknown = sorted(set(obs_cameras) - set(self.CAMERA_NAMES))
+            if unknown:
+                raise ValueError(
+                    f"unknown camera(s) {unknown} for {type(self).__name__}: its cameras are {list(self.CAMERA_NAMES)}"
+                )
+        self.camera_names = tuple(self.CAMERA_NAMES if obs_cameras is None else obs_cameras)
         if kwargs.get("control_mode") is None:
             kwargs["control_mode"] = self.DEFAULT_CONTROL_MODE
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -123,7 +141,7 @@ class SubgoalTask(BaseEnv):
     def _default_sensor_configs(self) -> list[CameraConfig]:
         size = self.CAMERA_SIZE_PX
         base_pose = sapien_utils.look_at(eye=list(self.BASE_CAMERA_EYE), target=list(self.BASE_CAMERA_TARGET))
-        return [
+        configs = [
             CameraConfig("base", pose=base_pose, width=size, height=size, fov=self.BASE_CAMERA_FOV_RAD),
             CameraConfig(
                 "hand",
@@ -136,6 +154,7 @@ class SubgoalTask(BaseEnv):
                 mount=self.agent.robot.links_map["panda_hand"],
             ),
         ]
+        return [c for c in configs if c.uid in self.camera_names]
 
     @property
     def _default_human_render_camera_configs(self) -> CameraConfig:
