@@ -203,6 +203,9 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
                 policy,
                 frames_per_batch=cfg.num_envs * cfg.frames_per_env_per_batch,
                 total_frames=-1,
+                # Each step's data goes to the CPU once, batched over envs (a no-op on the CPU
+                # backend), so the per-env episode assembly below never reads device tensors.
+                storing_device="cpu",
                 auto_register_policy_transforms=False,
             )
             for batch in collector:

@@ -47,6 +47,7 @@ class EvalConfig:
     episodes_per_task: int = 10
     num_envs: int = 2
     backend: str = "auto"
+    device: str = "auto"  # where a checkpoint policy runs: auto | cpu | cuda
     seed: int = 0
     out: Path = Path("outputs/eval")
     video: int = 0
@@ -81,9 +82,11 @@ def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
     return rows
 
 
-def policy_factory(spec: str, task_id: str, seed: int):
-    """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | a checkpoint path)."""
+def policy_factory(spec: str, task_id: str, seed: int, device: str = "auto"):
+    """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | a checkpoint path);
+    a checkpoint's model runs on `device` (auto | cpu | cuda; auto = CUDA where present)."""
     from hifvla_ms.evaluation.remote import RemotePolicy
+    from hifvla_ms.policies.checkpoint import resolve_device
     from hifvla_ms.policies.registry import load_policy, register_policy_scheme
 
     for scheme in ("ws", "wss"):
@@ -95,6 +98,8 @@ def policy_factory(spec: str, task_id: str, seed: int):
             f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path"
         )
     kwargs = {"seed": seed} if spec in ("expert", "random") else {}
+    if "://" not in spec and spec not in ("expert", "random"):
+        kwargs["device"] = resolve_device(device)
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
@@ -145,7 +150,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             run = run_task(
                 task_id,
                 mine,
-                policy_factory(cfg.policy, task_id, cfg.seed),
+                policy_factory(cfg.policy, task_id, cfg.seed, cfg.device),
                 cfg.num_envs,
                 backend=cfg.backend,
                 image_size=cfg.image_size,
@@ -265,6 +270,9 @@ def parse_args(argv: list[str]) -> EvalConfig:
     parser.add_argument("--episodes-per-task", type=int)
     parser.add_argument("--num-envs", type=int)
     parser.add_argument("--backend", choices=("auto", "cpu", "gpu"))
+    parser.add_argument(
+        "--device", choices=("auto", "cpu", "cuda"), help="where a checkpoint runs (auto: CUDA where present)"
+    )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--out", type=Path)
     parser.add_argument("--image-size", type=int)
@@ -288,6 +296,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
         episodes_per_task=args.episodes_per_task,
         num_envs=args.num_envs,
         backend=args.backend,
+        device=args.device,
         seed=args.seed,
         out=args.out,
         video=args.video,
@@ -314,7 +323,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
         )
     try:
         resolve_tasks(cfg)
-        policy_factory(cfg.policy, "", cfg.seed)  # validates the spec; builds nothing yet
+        policy_factory(cfg.policy, "", cfg.seed, cfg.device)  # validates the spec; builds nothing yet
     except (ValueError, FileNotFoundError) as exc:
         parser.error(str(exc))
     return cfg

@@ -24,6 +24,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="where a checkpoint runs (auto: CUDA where present)",
+    )
     parser.add_argument("--max-message-mb", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20)
     args = parser.parse_args(argv)
     if args.policy == "expert" and not args.task:
@@ -31,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     from hifvla_ms.eval import policy_factory
 
     try:
-        factory = policy_factory(args.policy, args.task, args.seed)
+        factory = policy_factory(args.policy, args.task, args.seed, args.device)
         server = PolicyServer(
             factory, host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20)
         )

@@ -30,6 +30,7 @@ from hifvla_ms.policies.checkpoint import (
     load_checkpoint,
     load_training_state,
     resolve_checkpoint_dir,
+    resolve_device,
     save_run_checkpoint,
 )
 from hifvla_ms.policies.models import HifPolicyModel, num_parameters
@@ -61,6 +62,7 @@ class TrainConfig:
     ckpt_every: int = 500
     max_episodes: int | None = None
     num_threads: int | None = None
+    device: str = "auto"  # where the model trains: auto (CUDA where present) | cpu | cuda
     # DAgger
     dagger: bool = False
     task: str | None = None
@@ -160,13 +162,14 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
         raise FileExistsError(
             f"{out} already holds a run; pass --resume to continue it, or choose another --out"
         )
+    device = resolve_device(cfg.device)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     dataset = dataset if dataset is not None else make_dataset(cfg)
 
     # -- model, optimizer, data sampler (restored on --resume) ---------------------------------
     resuming = cfg.resume and has_checkpoint(ckpt_dir)
-    model = load_checkpoint(ckpt_dir) if resuming else build_model(cfg, dataset)
+    model = load_checkpoint(ckpt_dir, device) if resuming else build_model(cfg, dataset).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     keys = model.input_keys() + model.target_keys()
     offline = OfflineBatches(dataset, keys, model.stats.vocab, model.config.max_words, seed=cfg.seed)
@@ -243,7 +246,7 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
             batch = offline.sample(cfg.batch_size - n_replay)
             if n_replay:
                 batch = torch.cat([batch, buffer.sample(n_replay).select(*batch.keys(True, True))])
-            metrics = train_step(model, optimizer, batch, cfg.grad_clip)
+            metrics = train_step(model, optimizer, batch.to(device), cfg.grad_clip)
             step += 1
             bar.update(1)
 
@@ -316,6 +319,12 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--num-threads", type=int, default=None)
+    p.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="where the model trains (auto: CUDA where present)",
+    )
     p.add_argument("--dagger", action="store_true")
     p.add_argument("--task", default=None, help="DAgger env: Task-v1 or Task-v1:variant")
     p.add_argument("--num-envs", type=int, default=2)
@@ -333,6 +342,10 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
             resolve_task_key(a.task)
         except ValueError as exc:  # includes UnknownTaskError, which lists the known ids
             p.error(str(exc))
+    try:
+        resolve_device(a.device)
+    except ValueError as exc:
+        p.error(str(exc))
     overrides = {
         k: v
         for k, v in dict(
@@ -363,6 +376,7 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
         ckpt_every=a.ckpt_every,
         max_episodes=a.max_episodes,
         num_threads=a.num_threads,
+        device=a.device,
         dagger=a.dagger,
         task=a.task,
         num_envs=a.num_envs,

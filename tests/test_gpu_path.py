@@ -14,6 +14,7 @@ import pytest
 import torch
 from gpu_standin import TASK_ID, TargetPolicy, make_standin_env, render, second_device
 from tensordict import TensorDict
+from torch.overrides import TorchFunctionMode
 from torchrl.envs.utils import step_mdp
 
 import hifvla_ms.collect as collect_mod
@@ -162,3 +163,86 @@ def test_reset_seed_and_mask_may_live_on_the_cpu():
     )
     out = env.reset(td)
     assert out["episode_seed"].cpu().tolist() == [4, 9]
+
+
+class CountDeviceReads(TorchFunctionMode):
+    """Counts reads of second-device tensors by the host (each one a sync + copy on CUDA)."""
+
+    READS = (
+        torch.Tensor.cpu,
+        torch.Tensor.numpy,
+        torch.Tensor.item,
+        torch.Tensor.tolist,
+        torch.Tensor.__bool__,
+    )
+    READS += (torch.Tensor.__int__, torch.Tensor.__float__, torch.Tensor.__index__)
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if args and isinstance(args[0], torch.Tensor) and args[0].device.type == SECOND.type:
+            to_cpu = func is torch.Tensor.to and any(
+                str(a).startswith("cpu") for a in (*args[1:], *kwargs.values())
+            )
+            self.count += func in self.READS or to_cpu
+        return func(*args, **kwargs)
+
+
+def test_runner_reads_the_device_a_fixed_number_of_times_per_step(monkeypatch):
+    _use_standin(monkeypatch, SECOND)
+    reads = {}
+    for n in (2, 6):  # n episodes on n envs: one round of 12 steps each
+        with CountDeviceReads() as counter:
+            run = run_task(TASK_ID, [(i, 100 + i) for i in range(n)], TargetPolicy, num_envs=n)
+        assert sum(r.length for r in run.results) == 12 * n
+        reads[n] = counter.count
+    assert reads[6] == reads[2], reads  # a per-env loop over device tensors would triple it
+
+
+def test_collector_reads_the_device_once_per_step_not_per_env(monkeypatch, tmp_path):
+    _use_standin(monkeypatch, SECOND)
+    monkeypatch.setattr(collect_mod, "resolve_task_key", lambda key: (TASK_ID, {}))
+    monkeypatch.setattr(collect_mod, "_make_policy", lambda cfg, task_id, n, dev: TargetPolicy(n))
+    reads = {}
+    for n in (2, 6):
+        cfg = collect_mod.CollectConfig(
+            tasks=[TASK_ID],
+            num_episodes=n,
+            num_envs=n,
+            cameras=["base"],
+            motion="none",
+            out=tmp_path / str(n),
+            frames_per_env_per_batch=12,
+        )
+        with CountDeviceReads() as counter:
+            assert collect_mod.collect_task(cfg, TASK_ID)["env_steps"] == 12 * n
+        reads[n] = counter.count
+    # The same 12 steps; the N=6 run resets more often (more episodes end), each reset is a few reads.
+    assert reads[6] < 1.4 * reads[2], reads  # per-env reads of the batch made it 2.6x
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_device_flag_auto_is_the_cpu_here_and_cuda_is_a_clear_error(tmp_path, capsys):
+    from hifvla_ms import eval as eval_cli
+    from hifvla_ms import serve, train
+    from hifvla_ms.policies.checkpoint import resolve_device
+
+    assert resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(ValueError, match="--device cpu or auto"):
+        resolve_device("cuda")
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    for run in (
+        lambda: eval_cli.main(["--policy", str(ckpt), "--task", "PushCube-v1", "--device", "cuda"]),
+        lambda: serve.main(["--policy", str(ckpt), "--device", "cuda", "--port", "0"]),
+        lambda: train.main(["--data", str(tmp_path), "--out", str(tmp_path / "run"), "--device", "cuda"]),
+    ):
+        try:
+            code = run()
+        except SystemExit as exc:  # argparse's parser.error
+            code = exc.code
+        assert code == 2
+        assert "sees no CUDA device" in capsys.readouterr().err

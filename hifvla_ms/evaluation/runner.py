@@ -202,30 +202,39 @@ def run_task(
             td_out = env.step(td)
             timings.env_steps += int(active.sum())
             nxt = td_out["next"]
-            info = nxt["info"]
+            # One transfer to the CPU per step of what the bookkeeping reads (and of the frames
+            # that are filmed or recorded): no per-env reads of device tensors in the loop below.
+            flags = _flags_on_cpu(nxt)
+            filmed = [i for i, res in enumerate(slots) if res is not None and res.seed_index in frames]
+            film = dict(zip(filmed, nxt["rgb", cams[0]][filmed].cpu().numpy(), strict=True)) if filmed else {}
+            if record:
+                step_cpu = td_out.to("cpu")
+                predicted = {
+                    cam: pred.cpu().numpy()
+                    for cam, pred in getattr(policy, "last_foresight_by_camera", {}).items()
+                }
             for i, res in enumerate(slots):
                 if res is None:
                     continue
                 res.length += 1
-                success = bool(info["success"][i])
+                success = bool(flags["success"][i])
                 res.success_once |= success
-                if "subgoals" in info:
-                    sg = info["subgoals"][i].tolist()
+                if "subgoals" in flags:
+                    sg = flags["subgoals"][i]
                     if not res.subgoal_steps:
                         res.subgoal_steps = [-1] * len(sg)
                     res.subgoal_steps = [
                         res.length if (v and s < 0) else s for v, s in zip(sg, res.subgoal_steps, strict=True)
                     ]
-                    res.num_subgoals = int(info["num_subgoals_done"][i])
-                failed = bool(info["fail"][i]) if "fail" in info else False
-                at_horizon = bool(nxt["truncated"][i])
-                end = failed or at_horizon
-                if res.seed_index in frames:
-                    frames[res.seed_index].append(annotate_frame(nxt["rgb", cams[0]][i].cpu().numpy(), res))
+                    res.num_subgoals = int(flags["num_subgoals_done"][i])
+                failed = bool(flags["fail"][i]) if "fail" in flags else False
+                end = failed or bool(flags["truncated"][i])
+                if i in film:
+                    frames[res.seed_index].append(annotate_frame(film[i], res))
                 if record:
-                    for cam, pred in getattr(policy, "last_foresight_by_camera", {}).items():
-                        foresight[i].setdefault(cam, []).append(pred[i].cpu().numpy().copy())
-                    rec = builders[i].add(td_out[i], end=end)
+                    for cam, pred in predicted.items():
+                        foresight[i].setdefault(cam, []).append(pred[i].copy())
+                    rec = builders[i].add(step_cpu[i], end=end)
                     if rec is not None:
                         for cam, rows in foresight[i].items():  # T rows (one per action) + the last again
                             rec.obs[f"predicted_foresight/{cam}"] = np.stack([*rows, rows[-1]]).astype(
@@ -236,8 +245,8 @@ def run_task(
                 if end:
                     res.success_at_end = success
                     reason = (
-                        _fail_reason_name(int(info["fail_reason"][i]))
-                        if failed and "fail_reason" in info
+                        _fail_reason_name(int(flags["fail_reason"][i]))
+                        if failed and "fail_reason" in flags
                         else ""
                     )
                     if failed and not reason:
@@ -257,6 +266,26 @@ def run_task(
             close()
     results.sort(key=lambda r: r.seed_index)
     return TaskRun(results=results, timings=timings, video_frames=frames, records=records)
+
+
+_FLAG_KEYS = ("success", "fail", "fail_reason", "num_subgoals_done", "subgoals")  # info keys read per step
+
+
+def _flags_on_cpu(nxt: TensorDict) -> dict[str, np.ndarray]:
+    """The per-env flags the bookkeeping reads (`truncated` and the `info` keys in `_FLAG_KEYS` that
+    the task has), packed into one int64 tensor so they reach the CPU in a single transfer."""
+    n = nxt.batch_size[0]
+    info = nxt.get("info")
+    cols = {"truncated": nxt.get("truncated")}
+    cols.update({k: info.get(k) for k in _FLAG_KEYS if k in info})
+    flat = [v.reshape(n, -1).to(torch.int64) for v in cols.values()]
+    packed = torch.cat(flat, dim=1).cpu().numpy()
+    out, col = {}, 0
+    for key, f in zip(cols, flat, strict=True):
+        width = f.shape[1]
+        out[key] = packed[:, col : col + width] if key == "subgoals" else packed[:, col]
+        col += width
+    return out
 
 
 def _bad_actions(action, n: int, dim: int) -> torch.Tensor:

@@ -139,6 +139,25 @@ def resolve_checkpoint_dir(path: str | Path) -> Path:
     return path
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """Where a model runs: `auto` -> CUDA where torch sees it, else the CPU; `cuda[:k]` without CUDA
+    is an error that names the fix."""
+    name = str(device)
+    if name not in DEVICES and not name.startswith("cuda:"):
+        raise ValueError(f"--device must be one of {DEVICES} (or cuda:K), got {name!r}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(
+            f"--device {name}: torch {torch.__version__} sees no CUDA device; use --device cpu or auto, "
+            "or install a CUDA build of torch on a machine with an NVIDIA GPU"
+        )
+    return torch.device(name)
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> HifPolicyModel:
     """The model saved in `path` (a checkpoint folder, a run folder or a file in one), in eval mode."""
     path = resolve_checkpoint_dir(path)
@@ -310,6 +329,7 @@ __all__ = [
     "load_checkpoint",
     "load_training_state",
     "model_inputs",
+    "resolve_device",
     "requirements_of",
     "has_checkpoint",
     "resolve_checkpoint_dir",
