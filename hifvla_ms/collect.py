@@ -26,7 +26,7 @@ from tqdm import tqdm
 from hifvla_ms.data.episode import EpisodeBuilder
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
 from hifvla_ms.data.writer import DatasetWriter
-from hifvla_ms.specs import merge_spec_and_flags, resolve_task_key, task_file_stem
+from hifvla_ms.specs import expand_task_keys, merge_spec_and_flags, resolve_task_key, task_file_stem
 
 CONTROL_MODE = "pd_ee_delta_pose"
 
@@ -51,6 +51,9 @@ class CollectConfig:
     expert_noise: float = 0.0
     max_attempts_factor: int = 3
     frames_per_env_per_batch: int = 16
+
+    def __post_init__(self) -> None:
+        self.tasks = expand_task_keys(self.tasks)  # "all" -> every registered task
 
     def validate(self) -> None:
         for t in self.tasks:
@@ -304,7 +307,7 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--task", help="comma-separated task ids")
+    parser.add_argument("--task", help="comma-separated task ids (Task-v1 or Task-v1:variant), or 'all'")
     parser.add_argument(
         "--recipe", help="collectors/<name>.toml or a path; its [collect] table gives the defaults"
     )
@@ -327,7 +330,7 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     if not args.recipe and not args.task:
         parser.error("give --task T[,T...] or --recipe NAME (e.g. --recipe default)")
     flags = dict(
-        tasks=args.task.split(",") if args.task else None,
+        tasks=(args.task if args.task == "all" else args.task.split(",")) if args.task else None,
         num_episodes=args.num_episodes,
         num_envs=args.num_envs,
         backend=args.backend,

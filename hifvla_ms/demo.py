@@ -1,7 +1,7 @@
 """`make demo`: the main job on its embedded default, a few minutes on 2 cores.
 
-1. Collect the default recipe (`collectors/default.toml`: 3 expert episodes of each of the four
-   tasks, 2 CPU envs, 128 px, base + hand cameras, MPEG-4 motion vectors) into `outputs/demo/data`.
+1. Collect the default recipe (`collectors/default.toml`: 3 expert episodes of every registered
+   task, 2 CPU envs, 128 px, base + hand cameras, MPEG-4 motion vectors) into `outputs/demo/data`.
 2. Validate the dataset and print where it went.
 3. Evaluate the scripted expert on the default suite (2 episodes per task row, fixed suite seeds,
    one tiled MP4 per task) into `outputs/demo/eval`, and print the path of `report.md`.

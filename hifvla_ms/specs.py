@@ -76,23 +76,50 @@ def merge_spec_and_flags(
     return values
 
 
+SUITE_ENTRY_KEYS = frozenset({"env_kwargs", "variants", "eval_seeds"})
+"""What a suite entry may hold: what code cannot know. Templates, horizon and subgoal names come
+from the env class (``python -m hifvla_ms.envs list`` prints them)."""
+
+
+def suite_entry(task_id: str, suite: str = "hifvla_suite") -> dict:
+    """The suite's `[tasks."<task_id>"]` table ({} when the suite has none); unknown keys raise."""
+    doc = load_spec("tasks", suite)
+    entry = doc.get("tasks", {}).get(task_id, {})
+    unknown = set(entry) - SUITE_ENTRY_KEYS
+    if unknown:
+        raise ValueError(
+            f'{doc["_path"]}: [tasks."{task_id}"] has keys {sorted(unknown)}; a suite entry holds only '
+            f"{sorted(SUITE_ENTRY_KEYS)} (templates, horizon and subgoals come from the env class)"
+        )
+    return entry
+
+
 def resolve_task_key(key: str, suite: str = "hifvla_suite") -> tuple[str, dict]:
     """`Task-v1` or `Task-v1:variant` -> (task id, env kwargs from the suite, variant applied)."""
     from hifvla_ms.envs.registry import check_task_id
 
     task_id, _, variant = key.partition(":")
     check_task_id(task_id)
-    doc = load_spec("tasks", suite)
-    spec = doc.get("tasks", {}).get(task_id, {})
+    spec = suite_entry(task_id, suite)
     kwargs = dict(spec.get("env_kwargs", {}))
     if variant:
         variants = spec.get("variants", {})
         if variant not in variants:
             raise ValueError(
-                f"{task_id} has no variant {variant!r} in {doc['_path']}; known: {sorted(variants)}"
+                f"{task_id} has no variant {variant!r} in {find_spec('tasks', suite)}; known: {sorted(variants)}"
             )
         kwargs.update(variants[variant])
     return task_id, kwargs
+
+
+def expand_task_keys(keys: str | list[str]) -> list[str]:
+    """Task keys from a recipe or flag: `"all"` (alone) means every task of ours, in registry order."""
+    keys = [keys] if isinstance(keys, str) else list(keys)
+    if keys == ["all"]:
+        from hifvla_ms.envs.registry import our_task_ids
+
+        return our_task_ids()
+    return keys
 
 
 def task_file_stem(key: str) -> str:

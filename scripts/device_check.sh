@@ -15,7 +15,8 @@ export PYTHONPATH="$(pwd)"
 nvidia-smi -L | tee "$OUT/gpu.txt"
 
 # One physx_cuda env per process: PhysX GPU cannot be re-initialised inside a process.
-for task in PressButtonsInOrder-v1 CoverAndStack-v1 PlaceBlocksOnPlates-v1 StowCubeInDrawer-v1; do
+TASKS=$(python3 -c "from hifvla_ms.envs import our_task_ids; print(*our_task_ids())")  # the registry
+for task in $TASKS; do
   for n in 64 512; do
     timeout 120 python3 - "$task" "$n" <<'PY' 2>&1 | tee -a "$OUT/gpu_tasks.txt" || echo "FAILED $task N=$n" | tee -a "$OUT/gpu_tasks.txt"
 import sys, time, torch

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -12,11 +11,7 @@ import torch
 import hifvla_ms.envs.tasks  # noqa: F401  (registers the task ids)
 from hifvla_ms.experts import make_expert
 from hifvla_ms.experts.base import rollout_expert
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - the project supports 3.10 with the tomli backport
-    import tomli as tomllib
+from hifvla_ms.specs import SUITE_ENTRY_KEYS, load_spec
 
 SUITE_PATH = Path(__file__).resolve().parents[1] / "tasks" / "hifvla_suite.toml"
 MIN_PIXEL_STD = 10.0  # a blank or single-colour frame has std ~0
@@ -119,13 +114,15 @@ def check_replay_reproduces_success(task_id: str, seed: int = 0) -> None:
 
 
 def check_suite_entry(task_id: str) -> None:
-    """The suite TOML documents the env as registered: template, horizon, subgoals, 50 seeds."""
-    entry = tomllib.loads(SUITE_PATH.read_text())["tasks"][task_id]
-    env = make_env(task_id)
-    base = env.unwrapped
-    assert base.INSTRUCTION_TEMPLATE in entry["instruction_templates"]
-    assert entry["max_episode_steps"] == env._max_episode_steps
-    assert tuple(entry["subgoals"]) == base.SUBGOAL_NAMES
+    """The suite entry holds only seeds, variants and env kwargs; 50 distinct seeds; its env kwargs
+    and every variant make the env (templates, horizon and subgoals are the class's)."""
+    entry = load_spec("tasks", str(SUITE_PATH))["tasks"][task_id]
+    assert set(entry) <= SUITE_ENTRY_KEYS, sorted(entry)
     seeds = entry["eval_seeds"]
     assert len(seeds) == 50 and len(set(seeds)) == 50 and all(isinstance(s, int) for s in seeds)
-    env.close()
+    kwargs = dict(entry.get("env_kwargs", {}))
+    for extra in [{}, *entry.get("variants", {}).values()]:
+        env = make_env(task_id, **{**kwargs, **extra})
+        base = env.unwrapped
+        assert base.INSTRUCTION_TEMPLATE and len(base.SUBGOAL_NAMES) > 0
+        env.close()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from hifvla_ms.specs import PACKAGED, find_spec, load_spec, resolve_task_key
+from hifvla_ms.specs import PACKAGED, expand_task_keys, find_spec, load_spec, resolve_task_key, suite_entry
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,3 +51,52 @@ def test_suite_variants_resolve_to_env_kwargs():
     assert resolve_task_key("PressButtonsInOrder-v1:no_cue") == ("PressButtonsInOrder-v1", {"cue": "none"})
     with pytest.raises(ValueError, match="no variant 'x'.*no_cue"):
         resolve_task_key("PressButtonsInOrder-v1:x")
+
+
+def test_suite_entry_with_class_owned_keys_is_an_error_naming_the_fix(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "tasks").mkdir()
+    (tmp_path / "tasks" / "old.toml").write_text(
+        '[tasks."PressButtonsInOrder-v1"]\nmax_episode_steps = 160\neval_seeds = [1]\n'
+    )
+    with pytest.raises(ValueError, match=r"\['max_episode_steps'\].*holds only.*come from the env class"):
+        suite_entry("PressButtonsInOrder-v1", "old")
+    with pytest.raises(ValueError, match="holds only"):
+        resolve_task_key("PressButtonsInOrder-v1", "old")
+
+
+def test_all_means_every_registered_task():
+    from hifvla_ms.collect import CollectConfig
+    from hifvla_ms.envs import our_task_ids
+
+    assert expand_task_keys("all") == our_task_ids() == CollectConfig(tasks="all").tasks
+    assert expand_task_keys(["A-v1", "B-v1:x"]) == ["A-v1", "B-v1:x"]
+    assert load_spec("collectors", "default")["collect"]["tasks"] == "all"
+
+
+def test_task_table_reads_the_registry(capsys):
+    from hifvla_ms.envs import our_task_ids
+    from hifvla_ms.envs.__main__ import main
+
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 + len(our_task_ids())
+    row = next(line for line in out if line.startswith("| PressButtonsInOrder-v1 |"))
+    assert "| 160 |" in row and "`pressed_1st`" in row and "`no_cue`" in row and "PressButtonsExpert" in row
+
+
+def test_expert_registry_refuses_a_second_expert_for_a_task():
+    from hifvla_ms.experts import EXPERTS, ScriptedExpert, register_expert
+
+    class Nameless(ScriptedExpert):
+        pass
+
+    with pytest.raises(ValueError, match="no TASK_ID"):
+        register_expert(Nameless)
+
+    class Rival(ScriptedExpert):
+        TASK_ID = "PressButtonsInOrder-v1"
+
+    with pytest.raises(ValueError, match="already has the expert PressButtonsExpert"):
+        register_expert(Rival)
+    assert EXPERTS["PressButtonsInOrder-v1"].__name__ == "PressButtonsExpert"

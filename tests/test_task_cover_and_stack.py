@@ -9,7 +9,7 @@ from task_helpers import (
 )
 
 from hifvla_ms.envs.tasks.base import FailReason
-from hifvla_ms.envs.tasks.cover_and_stack import PALETTE_NAMES, PALETTE_RGBA
+from hifvla_ms.envs.tasks.common import PALETTE_NAMES, PALETTE_RGBA
 from hifvla_ms.experts import make_expert
 
 TASK = "CoverAndStack-v1"

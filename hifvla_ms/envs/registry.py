@@ -1,8 +1,10 @@
-"""Task ids: which exist, and a clear error for the ones that do not."""
+"""Task ids: which exist, what each of ours declares (`task_info`), and a clear error for unknown ones."""
 
 from __future__ import annotations
 
 import importlib.util
+import inspect
+from dataclasses import dataclass
 
 
 class UnknownTaskError(ValueError):
@@ -66,4 +68,38 @@ def check_task_id(task_id: str) -> None:
         f"unknown task id {task_id!r}.{hint}\n"
         f"  hifvla-ms tasks: {', '.join(ours) if ours else '(none registered)'}\n"
         f"  ManiSkill tasks: {', '.join(others)}"
+    )
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    """What the env class of one of our tasks declares (the suite adds only seeds and kwargs)."""
+
+    task_id: str
+    module: str
+    max_episode_steps: int
+    subgoals: tuple[str, ...]
+    instruction_template: str
+    description: str  # first paragraph of the class docstring's "Task Description"
+
+
+def task_info(task_id: str) -> TaskInfo:
+    """The `TaskInfo` of one of our task ids (`UnknownTaskError` for others)."""
+    if task_id not in our_task_ids():
+        check_task_id(task_id)
+        raise UnknownTaskError(
+            f"{task_id!r} is a ManiSkill task, not one of ours: {', '.join(our_task_ids())}"
+        )
+    spec = _register_all()[task_id]
+    cls = spec.cls
+    doc = inspect.getdoc(cls) or ""
+    body = doc.split("**Task Description:**", 1)[-1].strip()
+    description = " ".join(body.split("\n\n", 1)[0].split())
+    return TaskInfo(
+        task_id=task_id,
+        module=cls.__module__,
+        max_episode_steps=int(spec.max_episode_steps),
+        subgoals=tuple(cls.SUBGOAL_NAMES),
+        instruction_template=cls.INSTRUCTION_TEMPLATE,
+        description=description,
     )

@@ -1,24 +1,24 @@
-"""Batched scripted experts, one per task id (``EXPERTS``), built with ``make_expert``."""
+"""Batched scripted experts, one per task id, built with ``make_expert``.
+
+An expert is one module in this package whose class carries ``@register_expert`` (see ``base.py``);
+modules are discovered (``pkgutil``), so adding one needs no edit here. ``base.py`` and
+``pick_place.py`` hold the shared machinery.
+"""
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
 import torch
 
-from hifvla_ms.experts.base import ScriptedExpert
-from hifvla_ms.experts.cover_and_stack import CoverAndStackExpert
-from hifvla_ms.experts.place_blocks import PlaceBlocksExpert
-from hifvla_ms.experts.press_buttons import PressButtonsExpert
-from hifvla_ms.experts.stow_drawer import StowDrawerExpert
+from hifvla_ms.experts.base import EXPERTS, ScriptedExpert, register_expert
 
-EXPERTS: dict[str, type[ScriptedExpert]] = {
-    cls.TASK_ID: cls
-    for cls in (
-        CoverAndStackExpert,
-        PlaceBlocksExpert,
-        PressButtonsExpert,
-        StowDrawerExpert,
-    )
-}
+SHARED_MODULES = frozenset({"base", "pick_place"})
+
+for _m in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+    if _m.name not in SHARED_MODULES and not _m.name.startswith("_"):
+        importlib.import_module(f"{__name__}.{_m.name}")
 
 
 def make_expert(
@@ -30,4 +30,4 @@ def make_expert(
     return EXPERTS[task_id](num_envs=num_envs, device=device, noise_std=noise_std, seed=seed)
 
 
-__all__ = ["EXPERTS", "ScriptedExpert", "make_expert"]
+__all__ = ["EXPERTS", "ScriptedExpert", "make_expert", "register_expert"]

@@ -5,9 +5,11 @@ An expert is a per-env phase machine in pure torch. It reads only the task's
 returns normalised ``pd_ee_delta_pose`` actions [N, 7] in [-1, 1]:
 ``[dx, dy, dz, drx, dry, drz, gripper]``.
 
-How to subclass:
+How to subclass (one module per task in this package; it is discovered, no other edit needed):
 
-1. Set ``TASK_ID`` (the env id the expert solves) and ``NUM_PHASES`` if useful for readers.
+1. Set ``TASK_ID`` (the env id the expert solves) and decorate the class with ``@register_expert``
+   (``make_expert(task_id, ...)`` then builds it). Read geometry (heights, sizes) from
+   ``privileged_state()`` too, never from the env class: the expert must run where no env is.
 2. Implement ``_act(priv) -> Tensor[N, 7]``. Typical body: compute a target TCP position / yaw and
    a gripper command per env from ``self.phase``; build the arm part with
    ``self.move_action(priv["tcp_pose"], target_pos, target_yaw)`` and the gripper with
@@ -92,6 +94,21 @@ def reached(pos: torch.Tensor, target: torch.Tensor, tol_m: float) -> torch.Tens
 def gripper_action(closed: torch.Tensor) -> torch.Tensor:
     """[N, 1] gripper command: -1 (close) where ``closed`` else +1 (open)."""
     return torch.where(closed, GRIPPER_CLOSED, GRIPPER_OPEN).float()[:, None]
+
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {}
+"""Task id -> expert class, filled by ``@register_expert`` when ``hifvla_ms.experts`` is imported."""
+
+
+def register_expert(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
+    """Class decorator: register ``cls`` as the expert of ``cls.TASK_ID`` (one expert per task id)."""
+    if not cls.TASK_ID:
+        raise ValueError(f"{cls.__name__} has no TASK_ID; set it to the env id the expert solves")
+    known = EXPERTS.get(cls.TASK_ID)
+    if known is not None and known.__qualname__ != cls.__qualname__:
+        raise ValueError(f"{cls.TASK_ID} already has the expert {known.__qualname__}; one expert per task id")
+    EXPERTS[cls.TASK_ID] = cls
+    return cls
 
 
 class ScriptedExpert:

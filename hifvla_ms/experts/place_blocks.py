@@ -6,16 +6,16 @@ from typing import ClassVar
 
 import torch
 
-from hifvla_ms.envs.tasks.place_blocks import PlaceBlocksOnPlatesEnv
-from hifvla_ms.experts.base import wrap_to_half_pi
-from hifvla_ms.experts.cover_and_stack import PickPlaceExpert
+from hifvla_ms.experts.base import register_expert, wrap_to_half_pi
+from hifvla_ms.experts.pick_place import PickPlaceExpert
 
 
+@register_expert
 class PlaceBlocksExpert(PickPlaceExpert):
     """One pick-and-place move per block: the first block (in block order) not on its plate now.
 
     Reads ``tcp_pose``, ``gripper_width``, ``block_pose`` [N, 7B], ``plate_pos`` [N, 3B] and
-    ``block_on_plate`` [N, B]; B (2 or 3) is read from the shapes.
+    ``block_on_plate`` [N, B] and ``block_rest_height`` [N, 1]; B (2 or 3) is read from the shapes.
     """
 
     TASK_ID = "PlaceBlocksOnPlates-v1"
@@ -37,7 +37,6 @@ class PlaceBlocksExpert(PickPlaceExpert):
         q = block[:, 3:7]
         # Yaw of the block about world z (blocks lie flat); the gripper matches it modulo 90 deg.
         yaw = torch.atan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-        env = PlaceBlocksOnPlatesEnv
-        rise = env.PLATE_THICKNESS_M + env.BLOCK_HALF_SIZE_M + self.RELEASE_HEIGHT_M
-        goal = plate + torch.tensor([0.0, 0.0, rise], device=self.device)
+        rise = priv["block_rest_height"] + self.RELEASE_HEIGHT_M
+        goal = plate + torch.cat([torch.zeros_like(rise), torch.zeros_like(rise), rise], dim=1)
         return block[:, :3], block[:, :3], wrap_to_half_pi(yaw), goal

@@ -6,9 +6,10 @@ from typing import ClassVar
 
 import torch
 
-from hifvla_ms.experts.base import ScriptedExpert, gripper_action, reached
+from hifvla_ms.experts.base import ScriptedExpert, gripper_action, reached, register_expert
 
 
+@register_expert
 class PressButtonsExpert(ScriptedExpert):
     """Phases: HOVER above the button of the current rank, PRESS down until the task's subgoal
     count passes that rank (or a timeout: lift and retry), LIFT back to hover height, DONE.

@@ -7,12 +7,13 @@ from typing import ClassVar
 
 import torch
 
-from hifvla_ms.experts.base import ScriptedExpert, gripper_action, reached, wrap_to_half_pi
+from hifvla_ms.experts.base import ScriptedExpert, gripper_action, reached, register_expert, wrap_to_half_pi
 
 
+@register_expert
 class StowDrawerExpert(ScriptedExpert):
     """Phase machine over ``handle_pos``, ``open_dir``, ``drawer_opening``, ``place_pos``,
-    ``cube_pose``, ``cabinet_yaw``, ``gripper_width`` and ``tcp_pose``.
+    ``cube_pose``, ``cabinet_yaw``, ``cube_half_size``, ``gripper_width`` and ``tcp_pose``.
 
     The pull hooks closed fingers behind the bar (between bar and front panel) and drags it along
     ``open_dir``; the push puts the closed fingers in front of the bar and drives it back. A lost
@@ -49,7 +50,6 @@ class StowDrawerExpert(ScriptedExpert):
     SHUT_TARGET_M: ClassVar[float] = 0.004
     CARROT_M: ClassVar[float] = 0.04  # look-ahead of the pull / push target along the slide
     PLACE_CLEARANCE_M: ClassVar[float] = 0.012  # cube bottom above the tray floor at release
-    CUBE_HALF_SIZE_M: ClassVar[float] = 0.02
     TOL_M: ClassVar[float] = 0.01
     GRASP_STEPS: ClassVar[int] = 6
     RELEASE_STEPS: ClassVar[int] = 5
@@ -70,7 +70,7 @@ class StowDrawerExpert(ScriptedExpert):
         )
         hook = priv["handle_pos"] - self.HOOK_OFFSET_M * open_dir - self.HOOK_DEPTH_M * up
         push = priv["handle_pos"] + self.PUSH_OFFSET_M * open_dir
-        place = priv["place_pos"] + (self.CUBE_HALF_SIZE_M + self.PLACE_CLEARANCE_M) * up
+        place = priv["place_pos"] + (priv["cube_half_size"] + self.PLACE_CLEARANCE_M) * up
 
         targets = {
             self.HOOK_ABOVE: hook + self.APPROACH_HEIGHT_M * up,

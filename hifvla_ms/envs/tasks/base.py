@@ -35,9 +35,9 @@ How to subclass (override the hooks in the order they run, like ManiSkill tasks 
 11. ``_after_task_state_restored(env_idx)`` (optional): re-apply simulator settings that depend on
     task state but are not part of the physical state (e.g. joint drive targets of latched buttons).
 
-Helpers for subclasses: ``sample_uniform`` / ``sample_ranges`` / ``sample_permutations`` (batched
-draws from a BatchedRNG, one row per env), ``yaw_quat`` (batched yaw quaternions) and ``add_box``
-(coloured box visual + collision on an actor or articulation-link builder).
+Helpers for subclasses (batched samplers, builders, the palette) live in ``common.py``. A task is
+one module in this package (discovered by ``hifvla_ms.envs.tasks``), one expert module in
+``hifvla_ms.experts``, one suite entry, one test file and one picture: see README "Extending".
 
 All task code must be batched over envs (``physx_cuda`` runs N envs in one process); poses read in
 ``_after_control_step`` are one step stale on GPU, which is why latching lives in ``evaluate()``.
@@ -68,6 +68,7 @@ class FailReason(IntEnum):
     WRONG_ORDER = 1
     OBJECT_DROPPED = 2
     OBJECT_OFF_TABLE = 3
+    WRONG_OBJECT = 4  # acted on an object the instruction did not name (e.g. the wrong cup)
 
 
 FAIL_REASON_NAMES: dict[int, str] = {int(r): r.name.lower() for r in FailReason}
@@ -310,44 +311,3 @@ class SubgoalTask(BaseEnv):
 
     def _after_task_state_restored(self, env_idx: torch.Tensor) -> None:
         """Re-apply simulator settings derived from task state (default: nothing)."""
-
-
-def sample_uniform(rng: np.random.RandomState, low: Any, high: Any, size: tuple[int, ...]) -> np.ndarray:
-    """Batched uniform draw: one row per env from a BatchedRNG, shape [b, *size]."""
-    return np.asarray(rng.uniform(low, high, size)).reshape(-1, *size)
-
-
-def sample_ranges(rng: np.random.RandomState, *ranges: tuple[float, float]) -> np.ndarray:
-    """One uniform draw per (low, high) range per env from a BatchedRNG, shape [b, len(ranges)]."""
-    low, high = zip(*ranges, strict=True)
-    return sample_uniform(rng, list(low), list(high), (len(ranges),))
-
-
-def sample_permutations(rng: np.random.RandomState, n: int) -> np.ndarray:
-    """One random permutation of range(n) per env from a BatchedRNG, int64 [b, n]."""
-    return np.asarray(rng.permutation(n)).reshape(-1, n).astype(np.int64)
-
-
-def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
-    """wxyz quaternions [b, 4] for rotations by ``yaw`` (rad, [b]) about world z."""
-    half = yaw / 2
-    zeros = torch.zeros_like(half)
-    return torch.stack([torch.cos(half), zeros, zeros, torch.sin(half)], dim=-1)
-
-
-def add_box(
-    builder: Any,
-    half_size: tuple[float, float, float],
-    color: tuple[float, ...],
-    pos: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    collision: bool = True,
-    material: sapien.physx.PhysxMaterial | None = None,
-) -> None:
-    """Add a coloured box visual (and the matching collision) to an actor or link builder."""
-    pose = sapien.Pose(p=list(pos))
-    if collision:
-        builder.add_box_collision(pose=pose, half_size=list(half_size), material=material)
-    render_material = sapien.render.RenderMaterial(
-        base_color=[*color[:3], 1.0] if len(color) == 3 else list(color)
-    )
-    builder.add_box_visual(pose=pose, half_size=list(half_size), material=render_material)

@@ -1,117 +1,20 @@
-"""CoverAndStack-v1: cover a cube with one bowl, then stack the other bowl on that bowl.
-
-Also home of the helpers the two colour-matching tasks share (this module and ``place_blocks.py``):
-a colour palette, per-env recolourable actors and separated xy sampling. They are candidates for
-``base.py`` once more tasks need them.
-"""
+"""CoverAndStack-v1: cover a cube with one bowl, then stack the other bowl on that bowl."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
 import sapien
 import torch
-from mani_skill.envs.scene import ManiSkillScene
-from mani_skill.utils.building.actor_builder import ActorBuilder
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
-from transforms3d.quaternions import axangle2quat, qmult
 
-from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask, sample_permutations, sample_uniform, yaw_quat
-
-# ---------------------------------------------------------------------------------------------
-# Shared by the colour-matching tasks
-# ---------------------------------------------------------------------------------------------
-# Distinct, nameable colours: instructions name them, so a person must agree with the name.
-PALETTE_NAMES: tuple[str, ...] = ("red", "green", "blue", "yellow", "purple", "cyan")
-PALETTE_RGBA: tuple[tuple[float, float, float, float], ...] = (
-    (0.85, 0.08, 0.08, 1.0),
-    (0.10, 0.70, 0.15, 1.0),
-    (0.10, 0.25, 0.90, 1.0),
-    (0.95, 0.85, 0.10, 1.0),
-    (0.55, 0.15, 0.75, 1.0),
-    (0.10, 0.80, 0.85, 1.0),
-)
-# A sapien cylinder's axis is its local x: rotate x onto world z for discs, plates and knobs.
-X_TO_Z = axangle2quat([0.0, 1.0, 0.0], np.pi / 2)
+from hifvla_ms.envs.tasks import common
+from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask
+from hifvla_ms.envs.tasks.common import PALETTE_NAMES, UpturnedBowl, is_upright, rest_reward
 
 
-class RecolourableActorBuilder(ActorBuilder):
-    """Actor builder that gives every sub-scene's entity its own render material.
-
-    ManiSkill shares one ``RenderMaterial`` between the copies of an actor in all parallel envs, so
-    a colour change would hit every env. With one material per entity (all visual shapes of the
-    entity share it) each env's colour can be set at reset from that env's episode RNG, which keeps
-    "seed s gives the same episode whatever num_envs is" true for colours too.
-    """
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.materials: list[sapien.render.RenderMaterial] = []  # index = position in scene_idxs
-
-    def build_entity(self) -> sapien.Entity:
-        material = sapien.render.RenderMaterial(base_color=[1.0, 1.0, 1.0, 1.0], roughness=0.6)
-        for record in self.visual_records:
-            record.material = material
-        self.materials.append(material)
-        return super().build_entity()
-
-
-def recolourable_builder(scene: ManiSkillScene) -> RecolourableActorBuilder:
-    """A ``RecolourableActorBuilder`` bound to ``scene`` (what ``scene.create_actor_builder`` does)."""
-    builder = RecolourableActorBuilder()
-    builder.set_scene(scene)
-    return builder
-
-
-def apply_colours(
-    materials: Sequence[sapien.render.RenderMaterial], env_idx: torch.Tensor, colour_ids: torch.Tensor
-) -> None:
-    """Set palette colour ``colour_ids[i]`` on env ``env_idx[i]``'s material (reset-time only)."""
-    for i, c in zip(env_idx.tolist(), colour_ids.tolist(), strict=True):
-        materials[i].set_base_color(list(PALETTE_RGBA[c]))
-
-
-def sample_separated_xy(
-    rng: np.random.RandomState,
-    radii_m: Sequence[float],
-    low_m: Sequence[float],
-    high_m: Sequence[float],
-    margin_m: float,
-    tries: int = 64,
-) -> np.ndarray:
-    """[b, M, 2] xy positions, one set per env, keeping footprints ``radii_m`` ``margin_m`` apart.
-
-    Batched rejection sampling: every env draws ``tries`` candidate sets from its own RNG (so the
-    result does not depend on the batch) and keeps the first that satisfies every pairwise
-    separation, or the least-violating one if none does.
-    """
-    m = len(radii_m)
-    cand = np.asarray(rng.uniform(low_m, high_m, size=(tries, m, 2))).reshape(-1, tries, m, 2)
-    i, j = np.triu_indices(m, k=1)
-    radii = np.asarray(radii_m)
-    slack = np.linalg.norm(cand[:, :, i] - cand[:, :, j], axis=-1) - (radii[i] + radii[j] + margin_m)
-    worst = slack.min(axis=-1)  # [b, tries]
-    valid = worst >= 0
-    choice = np.where(valid.any(axis=1), valid.argmax(axis=1), worst.argmax(axis=1))
-    return cand[np.arange(cand.shape[0]), choice]
-
-
-def is_upright(q: torch.Tensor, cos_tol: float) -> torch.Tensor:
-    """bool[N]: whether the local z axis of wxyz quaternions ``q`` points within acos(cos_tol) of +z."""
-    return 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2) > cos_tol
-
-
-def rest_reward(dist_m: torch.Tensor) -> torch.Tensor:
-    """Shaping in [0, 1] that grows as a distance (m) shrinks."""
-    return 1.0 - torch.tanh(5.0 * dist_m)
-
-
-# ---------------------------------------------------------------------------------------------
-# The task
-# ---------------------------------------------------------------------------------------------
 @register_env("CoverAndStack-v1", max_episode_steps=160)
 class CoverAndStackEnv(SubgoalTask):
     """
@@ -123,7 +26,7 @@ class CoverAndStackEnv(SubgoalTask):
     camera), then picks the other bowl and places it on top of the first.
 
     A bowl is one dynamic actor made of convex pieces: a flat base disc, a ring of
-    ``BOWL_NUM_WALL_SEGMENTS`` thin box walls that flare out towards the rim, and a cylindrical
+    ``BOWL.num_wall_segments`` thin box walls that flare out towards the rim, and a cylindrical
     knob; the visual shapes are the same pieces. The base disc overhangs the wall, so a bowl placed
     on another rests on that lip with the lower bowl's knob inside it.
 
@@ -149,18 +52,7 @@ class CoverAndStackEnv(SubgoalTask):
     TASK_STATE_KEYS = ("colour_ids", "cover_idx")
 
     CUBE_HALF_SIZE_M: ClassVar[float] = 0.02
-    # Bowl frame: origin at the centre of the rim plane, +z through the base (rim down = identity).
-    BOWL_WALL_HEIGHT_M: ClassVar[float] = 0.055  # rim to the underside of the base disc
-    BOWL_WALL_THICKNESS_M: ClassVar[float] = 0.006
-    BOWL_RIM_RADIUS_M: ClassVar[float] = 0.058  # wall mid-line at the rim (inner ~0.055 = 2.75 cube halves)
-    BOWL_TOP_RADIUS_M: ClassVar[float] = 0.052  # wall mid-line under the base: the flare
-    BOWL_NUM_WALL_SEGMENTS: ClassVar[int] = 16
-    BOWL_BASE_RADIUS_M: ClassVar[float] = 0.063  # > rim outer radius: a stacked bowl's rim rests on it
-    BOWL_BASE_THICKNESS_M: ClassVar[float] = 0.006
-    BOWL_KNOB_RADIUS_M: ClassVar[float] = 0.012  # 2.4 cm: well inside the Panda's 8 cm opening
-    BOWL_KNOB_HEIGHT_M: ClassVar[float] = 0.035  # < wall height, so it fits inside a bowl stacked on it
-    BOWL_DENSITY_KG_PER_M3: ClassVar[float] = 500.0
-    BOWL_SPAWN_Z_M: ClassVar[float] = 0.001  # tilted wall boxes dip ~0.3 mm below the rim plane
+    BOWL: ClassVar[UpturnedBowl] = UpturnedBowl()  # both bowls (common.UpturnedBowl)
 
     SPAWN_LOW_M: ClassVar[tuple[float, float]] = (-0.12, -0.22)
     SPAWN_HIGH_M: ClassVar[tuple[float, float]] = (0.10, 0.22)
@@ -177,17 +69,17 @@ class CoverAndStackEnv(SubgoalTask):
     @property
     def bowl_stack_offset(self) -> float:
         """Height (m) of a bowl resting on another above the lower bowl's origin."""
-        return self.BOWL_WALL_HEIGHT_M + self.BOWL_BASE_THICKNESS_M
+        return self.BOWL.stack_offset_m
 
     @property
     def knob_top_z(self) -> float:
         """Height (m) of the knob's top face above the bowl origin."""
-        return self.bowl_stack_offset + self.BOWL_KNOB_HEIGHT_M
+        return self.BOWL.knob_top_z_m
 
     # ------------------------------------------------------------------ scene
     def _load_scene(self, options: dict) -> None:
         super()._load_scene(options)
-        builder = recolourable_builder(self.scene)
+        builder = common.recolourable_builder(self.scene)
         half = self.CUBE_HALF_SIZE_M
         builder.add_box_collision(half_size=[half] * 3)
         builder.add_box_visual(half_size=[half] * 3)
@@ -198,9 +90,9 @@ class CoverAndStackEnv(SubgoalTask):
         self.bowls: list[Actor] = []
         self._bowl_materials: list[list[sapien.render.RenderMaterial]] = []
         for i in range(2):
-            builder = recolourable_builder(self.scene)
-            self._add_bowl_shapes(builder)
-            builder.initial_pose = sapien.Pose(p=[0.0, 0.2 * (2 * i - 1), self.BOWL_SPAWN_Z_M])
+            builder = common.recolourable_builder(self.scene)
+            self.BOWL.add_shapes(builder)
+            builder.initial_pose = sapien.Pose(p=[0.0, 0.2 * (2 * i - 1), self.BOWL.spawn_z_m])
             self.bowls.append(builder.build(f"bowl_{i}"))
             self._bowl_materials.append(builder.materials)
 
@@ -208,64 +100,41 @@ class CoverAndStackEnv(SubgoalTask):
         self.colour_ids = torch.zeros((n, 3), dtype=torch.long, device=self.device)  # cube, bowl_0, bowl_1
         self.cover_idx = torch.zeros(n, dtype=torch.long, device=self.device)  # which bowl covers
 
-    def _add_bowl_shapes(self, builder: ActorBuilder) -> None:
-        """Base disc + flared ring of wall boxes + knob, each a convex collision shape and visual."""
-        h, t = self.BOWL_WALL_HEIGHT_M, self.BOWL_WALL_THICKNESS_M
-        flare = self.BOWL_RIM_RADIUS_M - self.BOWL_TOP_RADIUS_M
-        tilt = np.arctan2(flare, h)  # top of each wall leans in by this angle
-        mid_radius = (self.BOWL_RIM_RADIUS_M + self.BOWL_TOP_RADIUS_M) / 2
-        n_seg = self.BOWL_NUM_WALL_SEGMENTS
-        # Wide enough that neighbouring boxes overlap on the outer face too: no seam to see through.
-        width = 2 * (self.BOWL_RIM_RADIUS_M + t / 2) * np.tan(np.pi / n_seg) * 1.08
-        half_size = [t / 2, width / 2, np.hypot(h, flare) / 2]  # x radial, y tangential, z along wall
-        density = self.BOWL_DENSITY_KG_PER_M3
-        for k in range(n_seg):
-            phi = 2 * np.pi * k / n_seg
-            q = qmult(axangle2quat([0, 0, 1], phi), axangle2quat([0, 1, 0], -tilt))
-            pose = sapien.Pose([mid_radius * np.cos(phi), mid_radius * np.sin(phi), h / 2], q)
-            builder.add_box_collision(pose=pose, half_size=half_size, density=density)
-            builder.add_box_visual(pose=pose, half_size=half_size)
-        base_t = self.BOWL_BASE_THICKNESS_M
-        base_pose = sapien.Pose([0.0, 0.0, h + base_t / 2], X_TO_Z)
-        builder.add_cylinder_collision(base_pose, self.BOWL_BASE_RADIUS_M, base_t / 2, density=density)
-        builder.add_cylinder_visual(base_pose, self.BOWL_BASE_RADIUS_M, base_t / 2)
-        knob_pose = sapien.Pose([0.0, 0.0, h + base_t + self.BOWL_KNOB_HEIGHT_M / 2], X_TO_Z)
-        builder.add_cylinder_collision(
-            knob_pose, self.BOWL_KNOB_RADIUS_M, self.BOWL_KNOB_HEIGHT_M / 2, density=density
-        )
-        builder.add_cylinder_visual(knob_pose, self.BOWL_KNOB_RADIUS_M, self.BOWL_KNOB_HEIGHT_M / 2)
-
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict) -> None:
         super()._initialize_episode(env_idx, options)
         b = len(env_idx)
         rng = self._batched_episode_rng[env_idx]
-        colours = torch.as_tensor(sample_permutations(rng, len(PALETTE_NAMES))[:, :3], device=self.device)
+        colours = torch.as_tensor(
+            common.sample_permutations(rng, len(PALETTE_NAMES))[:, :3], device=self.device
+        )
         self.colour_ids[env_idx] = colours
         self.cover_idx[env_idx] = torch.as_tensor(rng.randint(0, 2), device=self.device).reshape(b).long()
         # The cube gets a bowl-sized footprint too: the cover bowl will stand there, and it must
         # not touch the stack bowl.
-        bowl_r = self.BOWL_BASE_RADIUS_M
-        xy = sample_separated_xy(rng, (bowl_r,) * 3, self.SPAWN_LOW_M, self.SPAWN_HIGH_M, self.SPAWN_MARGIN_M)
-        cube_yaw = sample_uniform(rng, 0.0, np.pi / 2, (1,))[:, 0]
+        bowl_r = self.BOWL.base_radius_m
+        xy = common.sample_separated_xy(
+            rng, (bowl_r,) * 3, self.SPAWN_LOW_M, self.SPAWN_HIGH_M, self.SPAWN_MARGIN_M
+        )
+        cube_yaw = common.sample_uniform(rng, 0.0, np.pi / 2, (1,))[:, 0]
         xy = torch.as_tensor(xy, dtype=torch.float32, device=self.device)
         z = torch.zeros((b, 1), device=self.device)
         self.cube.set_pose(
             Pose.create_from_pq(
                 p=torch.cat([xy[:, 0], z + self.CUBE_HALF_SIZE_M], dim=1),
-                q=yaw_quat(torch.as_tensor(cube_yaw, dtype=torch.float32, device=self.device)),
+                q=common.yaw_quat(torch.as_tensor(cube_yaw, dtype=torch.float32, device=self.device)),
             )
         )
         for i, bowl in enumerate(self.bowls):
-            bowl.set_pose(Pose.create_from_pq(p=torch.cat([xy[:, i + 1], z + self.BOWL_SPAWN_Z_M], dim=1)))
+            bowl.set_pose(Pose.create_from_pq(p=torch.cat([xy[:, i + 1], z + self.BOWL.spawn_z_m], dim=1)))
         self._after_task_state_restored(env_idx)
 
     def _after_task_state_restored(self, env_idx: torch.Tensor) -> None:
         # Colours are render state, not physical state: re-apply them whenever the episode
         # parameters change (reset or set_state_dict of a recorded state).
         ids = self.colour_ids[env_idx].cpu()
-        apply_colours(self._cube_materials, env_idx.cpu(), ids[:, 0])
+        common.apply_colours(self._cube_materials, env_idx.cpu(), ids[:, 0])
         for i, materials in enumerate(self._bowl_materials):
-            apply_colours(materials, env_idx.cpu(), ids[:, i + 1])
+            common.apply_colours(materials, env_idx.cpu(), ids[:, i + 1])
 
     # ------------------------------------------------------------------ evaluation
     def _bowl_roles(self) -> tuple[Pose, Pose]:
@@ -322,9 +191,18 @@ class CoverAndStackEnv(SubgoalTask):
 
     # ------------------------------------------------------------------ observations
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
-        """``cube_pose``, ``cover_bowl_pose``, ``stack_bowl_pose``: [N, 7] (p, wxyz q), bowls by role."""
+        """``cube_pose``, ``cover_bowl_pose``, ``stack_bowl_pose``: [N, 7] (p, wxyz q), bowls by role;
+        geometry: ``knob_top_z`` [N, 1] (knob top above a bowl's origin, m) and ``bowl_stack_offset``
+        [N, 1] (a bowl resting on another sits this high above the lower bowl's origin, m)."""
         cover, stack = self._bowl_roles()
-        return dict(cube_pose=self.cube.pose.raw_pose, cover_bowl_pose=cover, stack_bowl_pose=stack)
+        ones = torch.ones((self.num_envs, 1), device=self.device)
+        return dict(
+            cube_pose=self.cube.pose.raw_pose,
+            cover_bowl_pose=cover,
+            stack_bowl_pose=stack,
+            knob_top_z=ones * self.knob_top_z,
+            bowl_stack_offset=ones * self.bowl_stack_offset,
+        )
 
     def _instruction_fields(self) -> list[dict[str, str]]:
         ids = self.colour_ids.cpu()

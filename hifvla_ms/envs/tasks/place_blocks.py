@@ -10,14 +10,17 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
 
-from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask, sample_permutations, sample_uniform, yaw_quat
-from hifvla_ms.envs.tasks.cover_and_stack import (
+from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask
+from hifvla_ms.envs.tasks.common import (
     PALETTE_NAMES,
     X_TO_Z,
     apply_colours,
     recolourable_builder,
     rest_reward,
+    sample_permutations,
     sample_separated_xy,
+    sample_uniform,
+    yaw_quat,
 )
 
 
@@ -181,11 +184,16 @@ class PlaceBlocksOnPlatesEnv(SubgoalTask):
 
     # ------------------------------------------------------------------ observations
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
-        """``block_pose`` [N, 7B] (p, wxyz q per block), ``plate_pos`` [N, 3B], ``block_on_plate`` [N, B]."""
+        """``block_pose`` [N, 7B] (p, wxyz q per block), ``plate_pos`` [N, 3B], ``block_on_plate`` [N, B];
+        geometry: ``block_rest_height`` [N, 1] (a block resting on a plate has its centre this high
+        above ``plate_pos``, m)."""
         return dict(
             block_pose=torch.cat([blk.pose.raw_pose for blk in self.blocks], dim=1),
             plate_pos=torch.cat([plt.pose.p for plt in self.plates], dim=1),
             block_on_plate=self._on_plate_now.float(),
+            block_rest_height=torch.full(
+                (self.num_envs, 1), self.plate_top_z + self.BLOCK_HALF_SIZE_M, device=self.device
+            ),
         )
 
     # ------------------------------------------------------------------ rewards

@@ -10,10 +10,18 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Articulation, Pose
 
-from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask, add_box, sample_permutations, sample_uniform
+from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask
+from hifvla_ms.envs.tasks.common import (
+    PALETTE_NAMES,
+    PALETTE_RGBA,
+    add_box,
+    check_choice,
+    sample_permutations,
+    sample_uniform,
+)
 
-COLOUR_NAMES: tuple[str, ...] = ("red", "green", "blue")
-COLOUR_RGB: tuple[tuple[float, float, float], ...] = ((0.85, 0.08, 0.08), (0.1, 0.7, 0.15), (0.1, 0.25, 0.9))
+COLOUR_NAMES: tuple[str, ...] = PALETTE_NAMES[:3]  # red, green, blue
+COLOUR_RGB: tuple[tuple[float, ...], ...] = PALETTE_RGBA[:3]
 CUES: tuple[str, ...] = ("latch", "none")
 # Joint frame x axis is the prismatic axis: rotate it onto world -z so positive qpos = pressed depth.
 X_TO_DOWN = [0.7071068, 0.0, 0.7071068, 0.0]
@@ -58,9 +66,7 @@ class PressButtonsInOrderEnv(SubgoalTask):
     SLOT_X_RANGE_M: ClassVar[tuple[float, float]] = (-0.08, 0.10)
 
     def __init__(self, *args, cue: str = "latch", **kwargs):
-        if cue not in CUES:
-            raise ValueError(f"cue must be one of {CUES}, got {cue!r}")
-        self.cue = cue
+        self.cue = check_choice("cue", cue, CUES)
         super().__init__(*args, **kwargs)
 
     @property
@@ -79,7 +85,7 @@ class PressButtonsInOrderEnv(SubgoalTask):
         self.pressed = torch.zeros((n, 3), dtype=torch.bool, device=self.device)  # per colour
         self._wrong_press = torch.zeros(n, dtype=torch.bool, device=self.device)
 
-    def _build_button(self, colour: str, rgb: tuple[float, float, float], y: float) -> Articulation:
+    def _build_button(self, colour: str, rgb: tuple[float, ...], y: float) -> Articulation:
         builder = self.scene.create_articulation_builder()
         builder.initial_pose = sapien.Pose(p=[0.0, y, 0.0])
         housing = builder.create_link_builder(parent=None)

@@ -11,7 +11,8 @@ from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Articulation, Pose
 
-from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask, add_box, sample_ranges, yaw_quat
+from hifvla_ms.envs.tasks.base import FailReason, SubgoalTask
+from hifvla_ms.envs.tasks.common import add_box, sample_ranges, yaw_quat
 
 # The drawer slides along the cabinet's local -x (towards the robot): rotate the joint's x onto -x.
 X_TO_MINUS_X = [0.0, 0.0, 0.0, 1.0]
@@ -206,7 +207,7 @@ class StowCubeInDrawerEnv(SubgoalTask):
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
         """``handle_pos`` [N, 3] bar centre, ``open_dir`` [N, 3] unit pull direction,
         ``drawer_opening`` [N, 1] (m), ``place_pos`` [N, 3] tray floor point just inside the front
-        panel, ``cube_pose`` [N, 7], ``cabinet_yaw`` [N, 1] (rad)."""
+        panel, ``cube_pose`` [N, 7], ``cabinet_yaw`` [N, 1] (rad), ``cube_half_size`` [N, 1] (m)."""
         q = self.cabinet.pose.q
         yaw = 2 * torch.atan2(q[:, 3], q[:, 0])
         open_dir = torch.stack([-torch.cos(yaw), -torch.sin(yaw), torch.zeros_like(yaw)], dim=1)
@@ -218,6 +219,7 @@ class StowCubeInDrawerEnv(SubgoalTask):
             place_pos=self._drawer_point(place_local),
             cube_pose=self.cube.pose.raw_pose,
             cabinet_yaw=yaw[:, None],
+            cube_half_size=torch.full((self.num_envs, 1), self.CUBE_HALF_SIZE_M, device=self.device),
         )
 
     def _subgoal_progress(self) -> torch.Tensor:
