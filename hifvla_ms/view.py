@@ -16,6 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from hifvla_ms.motion import MOTION_SOURCES
+
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
@@ -38,6 +40,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task", help="live mode: task id to run")
     parser.add_argument("--seed", type=int, default=0, help="live mode: first episode seed")
     parser.add_argument("--policy", default="expert", choices=("expert", "random"), help="live mode policy")
+    parser.add_argument(
+        "--motion",
+        default="mpeg4",
+        choices=sorted(MOTION_SOURCES),
+        help="live mode motion source (default: %(default)s)",
+    )
     args = parser.parse_args(argv)
     if (args.path is None) == (args.task is None):
         parser.error("give a dataset PATH, or --task T for live mode (not both)")
@@ -52,7 +60,14 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.task:
-            app = LiveViewer(args.task, seed=args.seed, policy=args.policy, host=args.host, port=args.port)
+            app = LiveViewer(
+                args.task,
+                seed=args.seed,
+                policy=args.policy,
+                host=args.host,
+                port=args.port,
+                motion=args.motion,
+            )
         elif args.export:
             out = export_html(args.path, args.episode, args.export, grid=args.grid)
             print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): open it in a browser, no server needed")

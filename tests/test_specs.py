@@ -53,16 +53,13 @@ def test_suite_variants_resolve_to_env_kwargs():
         resolve_task_key("PressButtonsInOrder-v1:x")
 
 
-def test_suite_entry_with_class_owned_keys_is_an_error_naming_the_fix(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "tasks").mkdir()
-    (tmp_path / "tasks" / "old.toml").write_text(
-        '[tasks."PressButtonsInOrder-v1"]\nmax_episode_steps = 160\neval_seeds = [1]\n'
-    )
+def test_suite_entry_with_class_owned_keys_is_an_error_naming_the_fix(tmp_path):
+    old = tmp_path / "old.toml"
+    old.write_text('[tasks."PressButtonsInOrder-v1"]\nmax_episode_steps = 160\neval_seeds = [1]\n')
     with pytest.raises(ValueError, match=r"\['max_episode_steps'\].*holds only.*come from the env class"):
-        suite_entry("PressButtonsInOrder-v1", "old")
+        suite_entry("PressButtonsInOrder-v1", str(old))
     with pytest.raises(ValueError, match="holds only"):
-        resolve_task_key("PressButtonsInOrder-v1", "old")
+        resolve_task_key("PressButtonsInOrder-v1", str(old))
 
 
 def test_all_means_every_registered_task():

@@ -3,31 +3,22 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from hifvla_ms.data.episode import EpisodeRecord
-from hifvla_ms.motion import BLOCK, DEFAULT_FPS, MV_MEAN, MV_STD, BlockMatchMotion, extract_video
+from hifvla_ms.motion import BLOCK, DEFAULT_FPS, MOTION_SOURCES, MV_MEAN, MV_STD, make_motion_source
 
-MOTION_METHODS = ("mpeg4", "h264", "blockmatch", "none")
+MOTION_METHODS = (*MOTION_SOURCES, "none")  # the registered motion sources, or no motion
 
 
 def episode_motion(frames: np.ndarray, method: str) -> np.ndarray:
-    """[T+1, 2, G, G] standardised motion for an episode's frames [T+1, H, W, 3] uint8.
+    """[T+1, 2, G, G] standardised motion for an episode's frames [T+1, H, W, 3] uint8, row 0 zeros.
 
-    Codecs re-encode the whole episode with one I-frame, as HiF-VLA's training pipeline does, so
-    row 0 is zeros. The block matcher compares consecutive frames and also gives zeros at row 0.
+    ``method`` names a registered motion source (`hifvla_ms.motion.sources`); codecs re-encode the
+    whole episode with one I-frame, as HiF-VLA's training pipeline does.
     """
-    if method in ("mpeg4", "h264"):
-        return extract_video(frames, codec=method)
-    if method == "blockmatch":
-        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-        moves = BlockMatchMotion(block=BLOCK)(x[:-1], x[1:]).numpy()
-        return (
-            np.concatenate([np.zeros_like(moves[:1]), moves])
-            if len(moves)
-            else np.zeros((1, *moves.shape[1:]), np.float32)
-        )
-    raise ValueError(f"unknown motion method {method!r}; choose one of {MOTION_METHODS}")
+    if method not in MOTION_SOURCES:
+        raise ValueError(f"unknown motion method {method!r}; choose one of {MOTION_METHODS}")
+    return make_motion_source(method, 1, tuple(frames.shape[1:3])).episode(frames)
 
 
 def attach_motion(ep: EpisodeRecord, cameras: tuple[str, ...], method: str) -> None:

@@ -29,7 +29,7 @@ from typing import Any
 import av
 import numpy as np
 
-from ._utils import env_indices
+from ._utils import check_frames, env_indices
 from .constants import BLOCK, DEFAULT_CODEC, DEFAULT_FPS
 from .normalize import standardize
 
@@ -114,26 +114,7 @@ def as_frames(frames: Any, *, name: str = "frames", size: tuple[int, int] | None
         frames = frames.detach().cpu().numpy()
     if not isinstance(frames, np.ndarray):
         raise ValueError(f"{name} must be a numpy array or torch tensor, got {type(frames).__name__}")
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        hint = (
-            " (channels-first? use x.permute(0, 2, 3, 1))"
-            if frames.ndim == 4 and frames.shape[1] == 3
-            else ""
-        )
-        raise ValueError(
-            f"{name} must have shape [T, H, W, 3] (RGB, channels last), got {tuple(frames.shape)}{hint}"
-        )
-    if frames.dtype != np.uint8:
-        raise ValueError(
-            f"{name} must be uint8 RGB in 0..255, got dtype {frames.dtype}; "
-            "convert with (x * 255).clip(0, 255).astype(np.uint8) if it is float in 0..1"
-        )
-    if frames.shape[1] < 2 or frames.shape[2] < 2:
-        raise ValueError(f"{name} must be at least 2 x 2 pixels, got {frames.shape[1]} x {frames.shape[2]}")
-    if size is not None and tuple(frames.shape[1:3]) != tuple(size):
-        raise ValueError(
-            f"{name} must be {size[0]} x {size[1]} pixels (H x W), got {frames.shape[1]} x {frames.shape[2]}"
-        )
+    check_frames(frames, name=name, size=size)
     return np.ascontiguousarray(frames)
 
 

@@ -3,8 +3,9 @@
 The evaluator (and DAgger's collector) call `HistorySupplier.update(td)` once per env step, before
 the policy. It writes the same keys `hifvla_ms.data.loader.WindowDataset` yields for training:
 
-  hindsight/<cam>   float32 [N, h, 2, G, G]  (history="motion"): streaming codec motion, one live
-                    encoder/decoder per env, into a `MotionHistory` window; cost flat in h
+  hindsight/<cam>   float32 [N, h, 2, G, G]  (history="motion"): the named motion source
+                    (`hifvla_ms.motion.sources`: mpeg4 / h264 stream one codec per env, blockmatch
+                    runs on the frames' device), into a `MotionHistory` window; cost flat in h
   frames/<cam>      uint8 [N, h, H, W, 3]    (history="frames"): the h frames before the current one
 
 Episode starts are read from `info/elapsed_steps == 0`, so streams restart exactly when envs reset.
@@ -17,21 +18,21 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-from hifvla_ms.motion import MotionHistory, StreamingCodecMotion
+from hifvla_ms.motion import MotionHistory, MotionSource, make_motion_source
 from hifvla_ms.policies.base import PolicyRequirements, episode_starts
 
 
 class HistorySupplier:
     """Per-env motion or frame history for N envs, updated one step at a time."""
 
-    def __init__(self, requirements: PolicyRequirements, num_envs: int, codec: str = "mpeg4"):
+    def __init__(self, requirements: PolicyRequirements, num_envs: int, motion: str = "mpeg4"):
         self.req = requirements
         self.num_envs = num_envs
         self.h = requirements.history_length
-        self.codec = codec
+        self.motion = motion  # a registered motion source name
         self.motion_s = 0.0  # time spent in motion extraction since construction
         self.motion_calls = 0
-        self._streams: dict[str, StreamingCodecMotion] = {}
+        self._streams: dict[str, MotionSource] = {}
         self._windows: dict[str, MotionHistory] = {}
         self._frames: dict[str, torch.Tensor] = {}
         self._prev: dict[str, torch.Tensor] = {}
@@ -57,16 +58,16 @@ class HistorySupplier:
     def _motion(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
         if cam not in self._streams:
-            self._streams[cam] = StreamingCodecMotion(
-                self.num_envs, tuple(frame.shape[1:3]), codec=self.codec
+            self._streams[cam] = make_motion_source(
+                self.motion, self.num_envs, tuple(frame.shape[1:3]), device=frame.device
             )
             grid = self._streams[cam].grid
-            self._windows[cam] = MotionHistory(self.num_envs, self.h, grid)
+            self._windows[cam] = MotionHistory(self.num_envs, self.h, grid, device=frame.device)
         if starts.any():
             idx = starts.nonzero().squeeze(-1).numpy()
             self._streams[cam].reset(idx)
             self._windows[cam].reset(idx)
-        self._windows[cam].push(torch.from_numpy(self._streams[cam].step(frame.cpu().numpy())))
+        self._windows[cam].push(self._streams[cam].step(frame))
         window = self._windows[cam].get()
         self.motion_s += time.perf_counter() - t0
         self.motion_calls += 1

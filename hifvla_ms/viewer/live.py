@@ -3,8 +3,9 @@
 The env is `hifvla_ms.envs.make_env` (one CPU worker, RGB cameras, env states recorded); each
 step's recorded state is restored into the viewer's own `TaskScene` to read the body poses, so
 the live view and the replay viewer draw exactly the same meshes. The camera panels show each
-frame with its hindsight motion as arrows, from a streaming codec fed the frames as they arrive
-(the same vectors the collector stores and the evaluator feeds hif).
+frame with its hindsight motion as arrows, from the named motion source (`hifvla_ms.motion.sources`,
+default the mpeg4 streaming codec) fed the frames as they arrive (the same vectors the collector
+stores and the evaluator feeds hif).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import torch
 import viser
 from tensordict import TensorDict
 
-from hifvla_ms.motion import StreamingCodecMotion
+from hifvla_ms.motion import make_motion_source
 from hifvla_ms.viewer.app import CONTROL_FPS, ServedViewer, task_scene
 from hifvla_ms.viewer.data import ViewerInputError
 from hifvla_ms.viewer.panel import camera_image
@@ -39,6 +40,7 @@ class LiveViewer(ServedViewer):
         image_size: int = 128,
         cameras: tuple[str, ...] = ("base", "hand"),
         autostart: bool = True,
+        motion: str = "mpeg4",
     ):
         from hifvla_ms.envs import UnknownTaskError, make_env
         from hifvla_ms.policies import ExpertPolicy, RandomPolicy
@@ -65,7 +67,10 @@ class LiveViewer(ServedViewer):
         )
         self.scene = task_scene(task, {})
         # Live hindsight arrows: one streaming codec per camera, fed every frame as it arrives.
-        self.motion = {cam: StreamingCodecMotion(1, image_size) for cam in cameras}
+        try:
+            self.motion = {cam: make_motion_source(motion, 1, image_size) for cam in cameras}
+        except ValueError as exc:
+            raise ViewerInputError(str(exc)) from exc
         self._grids: dict[str, np.ndarray] = {}
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("+z")
@@ -114,7 +119,7 @@ class LiveViewer(ServedViewer):
     def _observe(self, td: TensorDict) -> None:
         """This frame's motion grid per camera (all zeros at an episode's first frame)."""
         for cam, stream in self.motion.items():
-            self._grids[cam] = stream.step(td.get(("rgb", cam)).cpu().numpy())[0]
+            self._grids[cam] = stream.step(td.get(("rgb", cam))).cpu().numpy()[0]
 
     def motion_grid(self, cam: str) -> np.ndarray:
         """The hindsight grid [2, G, G] of the frame on screen for `cam` (the arrows drawn)."""
