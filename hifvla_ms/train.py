@@ -33,7 +33,7 @@ from hifvla_ms.policies.checkpoint import (
     resolve_device,
     save_run_checkpoint,
 )
-from hifvla_ms.policies.models import HifPolicyModel, num_parameters
+from hifvla_ms.policies.models import HifPolicyModel, PolicyConfig, num_parameters
 from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
 from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
 
@@ -88,7 +88,7 @@ def make_dataset(cfg: TrainConfig):
         history=max(cfg.history, 1),  # the loader needs >= 1; markov / h=0 ignore it
         chunk=cfg.chunk,
         cameras=cams,
-        with_frames=cfg.model == "framestack",
+        with_frames=PolicyConfig.get_choice_class(cfg.model).HISTORY_KIND == "frames",
         max_episodes=cfg.max_episodes,
     )
 
@@ -106,7 +106,7 @@ def build_model(cfg: TrainConfig, dataset) -> HifPolicyModel:
         history_at_input=cfg.history_at_input,
         **cfg.model_overrides,
     )
-    return HifPolicyModel(config, stats)
+    return config.model_class()(config, stats)  # the registered policy type's network
 
 
 def train_step(model, optimizer, batch, grad_clip: float) -> dict[str, float]:
@@ -299,7 +299,12 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p = argparse.ArgumentParser(prog="python -m hifvla_ms.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", nargs="+", required=True, help="collected dataset folders or .h5 files")
     p.add_argument("--out", required=True, type=Path, help="run folder")
-    p.add_argument("--model", choices=["hif", "markov", "framestack"], default="hif")
+    p.add_argument(
+        "--model",
+        choices=PolicyConfig.choices(),
+        default="hif",
+        help="registered policy type (default: %(default)s)",
+    )
     p.add_argument("--history", type=int, default=8)
     p.add_argument("--chunk", type=int, default=8)
     p.add_argument("--cameras", default=None, help="comma-separated, default: base")

@@ -208,7 +208,7 @@ def tiny_checkpoint(tmp_path_factory):
     from hifvla_ms.policies.models.vocab import build_vocab
 
     vocab = build_vocab(["press the red button, then the green button, then the blue button"])
-    cfg = HifConfig(model="hif", image_size=64, motion_grid=4, history=2, chunk=4, vocab_size=len(vocab))
+    cfg = HifConfig(image_size=64, motion_grid=4, history=2, chunk=4, vocab_size=len(vocab))
     torch.manual_seed(0)
     model = HifPolicyModel(cfg, NormStats(vocab=vocab))
     return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "ckpt", model)

@@ -26,10 +26,12 @@ import torch
 from tensordict import TensorDict
 from torch.utils.data import Dataset
 
+from hifvla_ms.data.state import STATE_KEYS as ENV_STATE_KEYS
+from hifvla_ms.data.state import dataset_path
 from hifvla_ms.data.validate import DatasetError, dataset_files, load_json, open_h5
 from hifvla_ms.motion import foresight_targets_all
 
-STATE_KEYS = ("obs/agent/qpos", "obs/agent/qvel", "obs/extra/tcp_pose")
+STATE_KEYS = tuple(dataset_path(k) for k in ENV_STATE_KEYS)  # the one contract: hifvla_ms.data.state
 
 
 def hindsight_index(t: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:

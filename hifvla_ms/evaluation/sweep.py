@@ -16,8 +16,6 @@ compares inference alone, `ratio_with_motion` adds the motion extracted between 
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
 from hifvla_ms.evaluation.stats import percentiles_ms
@@ -26,7 +24,7 @@ from hifvla_ms.evaluation.stats import percentiles_ms
 def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
     """[(kind, h, model, trained)] for the sweep, built from the checkpoint's config."""
     from hifvla_ms.policies.checkpoint import load_checkpoint
-    from hifvla_ms.policies.models.modeling_hif import HifPolicyModel
+    from hifvla_ms.policies.models import PolicyConfig
 
     trained = load_checkpoint(checkpoint)
     base = trained.config
@@ -35,19 +33,16 @@ def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
         if kind not in ("motion", "frames"):
             raise ValueError(f"--history-kind must be motion and/or frames, got {kind!r}")
         for h in lengths:
-            model_kind = "markov" if h == 0 else ("hif" if kind == "motion" else "framestack")
-            cfg = dataclasses.replace(
-                base,
-                model=model_kind,
-                history=h if h else base.history,
-                history_at_input=base.history_at_input and model_kind == "hif",
-            )
+            cls = PolicyConfig.for_history("none" if h == 0 else kind)  # the registry picks the type
+            fields = {**base.to_dict(), "type": cls.type, "history": h if h else base.history}
+            fields["history_at_input"] = base.history_at_input and cls.HISTORY_KIND == "motion"
+            cfg = PolicyConfig.from_dict(fields)
             same = cfg == base
             if same:
                 model = trained
             else:
                 torch.manual_seed(0)
-                model = HifPolicyModel(cfg, trained.stats).eval()
+                model = cfg.model_class()(cfg, trained.stats).eval()
             rows.append((kind, h, model, same))
     return rows
 

@@ -28,12 +28,13 @@ import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict, TensorDictBase
 
+from hifvla_ms.data.state import STATE_KEYS
 from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
-from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats, tokenize
+from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats, PolicyConfig, tokenize
 
 FORMAT, VERSION = "hifvla-ms/policy", 1
 LAST = "last"  # RUN/ckpt/last -> RUN/ckpt/<step>
-ENV_STATE_KEYS = (("agent", "qpos"), ("agent", "qvel"), ("extra", "tcp_pose"))  # loader STATE_KEYS order
+ENV_STATE_KEYS = STATE_KEYS  # hifvla_ms.data.state: the one spelling the loader uses too
 
 
 class CheckpointError(ValueError):
@@ -166,9 +167,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Hif
         raise CheckpointError(
             f"{path}/config.json is not a {FORMAT} checkpoint (format={doc.get('format')!r})"
         )
-    config = HifConfig.from_dict(doc["config"])
+    try:
+        config = PolicyConfig.from_dict(doc["config"])  # `type` picks the registered class
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}/config.json: {exc}") from exc
     stats = NormStats.from_dict(json.loads((path / "stats.json").read_text()))
-    model = HifPolicyModel(config, stats)
+    model = config.model_class()(config, stats)
     model.load_state_dict(load_file(str(path / "model.safetensors")))
     return model.to(device).eval()
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from hifvla_ms.policies.models import HifConfig, NormStats, build_vocab, clean_instruction, tokenize
+from hifvla_ms.policies.models import NormStats, PolicyConfig, build_vocab, clean_instruction, tokenize
 
 MIN_STD = 1e-2  # constant dimensions (the gripper of button pressing) keep a finite scale
 
@@ -31,13 +31,14 @@ def compute_stats(dataset) -> NormStats:
     )
 
 
-def model_config_for(dataset, stats: NormStats, **overrides) -> HifConfig:
-    """A `HifConfig` whose input/output shapes match `dataset` (image size, grid, dims, vocab)."""
+def model_config_for(dataset, stats: NormStats, model: str = "hif", **overrides) -> PolicyConfig:
+    """The config of registered policy type `model` with input/output shapes matching `dataset`
+    (image size, grid, dims, vocab)."""
     sample = dataset[0]
     cams = tuple(overrides.pop("cameras", None) or dataset.cameras)
     rgb = sample.get(("rgb", cams[0]))
     grid = sample.get(("foresight", cams[0])).shape[-1]
-    return HifConfig(
+    return PolicyConfig.get_choice_class(model)(
         cameras=cams,
         image_size=int(rgb.shape[0]),
         motion_grid=int(grid),

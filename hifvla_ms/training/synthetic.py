@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from hifvla_ms.data.state import STATE_DIM
+
 INSTRUCTIONS = (
     "press the red button, then the green button, then the blue button",
     "press the blue button, then the red button, then the green button",
@@ -25,7 +27,7 @@ class SyntheticWindows:
         history: int = 4,
         chunk: int = 8,
         cameras: tuple[str, ...] = ("base",),
-        state_dim: int = 25,
+        state_dim: int = STATE_DIM,
         action_dim: int = 7,
         seed: int = 0,
     ):

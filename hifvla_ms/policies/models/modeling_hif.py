@@ -219,12 +219,7 @@ class HifPolicyModel(nn.Module):
 
     # -- helpers -----------------------------------------------------------------------------------
     def input_keys(self) -> list:
-        keys = [("rgb", c) for c in self.config.cameras] + ["state", "instruction_tokens"]
-        if self.config.uses_motion:
-            keys += [("hindsight", c) for c in self.config.cameras]
-        if self.config.uses_frames:
-            keys += [("frames", c) for c in self.config.cameras]
-        return keys
+        return self.config.input_keys()  # the config owns the data contract
 
     def target_keys(self) -> list:
         keys = ["actions"]
