@@ -22,6 +22,7 @@ import hifvla_ms.envs.tasks  # noqa: F401  (registers the task ids)
 from hifvla_ms.envs.tasks.base import FAIL_REASON_NAMES
 from hifvla_ms.experts import EXPERTS, make_expert
 from hifvla_ms.experts.base import rollout_expert
+from hifvla_ms.specs import resolve_task_key
 
 
 def benchmark_task(task_id: str, episodes: int, seed: int, noise_std: float = 0.0, **env_kwargs) -> dict:
@@ -74,22 +75,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--tasks", nargs="*", default=sorted(EXPERTS), help="task ids (default: all experts)")
+    parser.add_argument(
+        "--tasks",
+        nargs="*",
+        default=sorted(EXPERTS),
+        help="task ids or Task-v1:variant keys (default: all experts)",
+    )
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--noise-std", type=float, default=0.0, help="Gaussian action noise of the expert")
     parser.add_argument("--images-dir", type=Path, default=None, help="also save first frames here")
     args = parser.parse_args(argv)
     rows = []
-    for task_id in args.tasks:
+    for key in args.tasks:
+        task_id, env_kwargs = resolve_task_key(key)  # the suite's env kwargs, variant applied
         if args.images_dir is not None:
             save_first_frame(task_id, args.images_dir / f"{task_id}.png")
         if args.episodes <= 0:
             continue
-        row = benchmark_task(task_id, args.episodes, args.seed, args.noise_std)
+        row = benchmark_task(task_id, args.episodes, args.seed, args.noise_std, **env_kwargs)
+        row["task"] = key
         rows.append(row)
         print(
-            f"{task_id}: success {row['success_rate']:.1%} over {row['episodes']} seeds, "
+            f"{key}: success {row['success_rate']:.1%} over {row['episodes']} seeds, "
             f"failures {row['failures']} (seeds {row['failed_seeds']}), mean length {row['mean_length']:.1f} "
             f"(successful: mean {row['mean_success_length']:.1f}, max {row['max_success_length']}), "
             f"{row['steps_per_s']:.0f} steps/s",
