@@ -5,9 +5,12 @@ every step although only `base` is read; "requested only" builds `base` alone (t
 Both run in this one process, alternating, `--repeats` times each, so machine noise hits both
 alike; it prints medians and the ratio.
 
+- env step: one in-process env stepping `--steps` zero actions (no workers, no policy);
 - eval: `run_task` with the scripted expert asking for RGB from `base` (as an RGB policy would),
   `--episodes` episodes on `--num-envs` CPU workers, capped at `--steps` steps each;
 - collect: `collect_task` with the expert, `--cameras base`, no motion, `--episodes` kept episodes.
+
+Both figures are env-steps/s of stepping (worker start-up excluded).
 
     HEAVY_WHOLE=1 /work/tools/heavy .venv/bin/python benchmarks/camera_cost.py [--image-size 128]
 """
@@ -35,7 +38,6 @@ def eval_steps_per_s(
         requirements = replace(ExpertPolicy.requirements, obs="rgb", cameras=("base",), image_size=image_size)
 
     units = [(i, 1000 + i) for i in range(episodes)]
-    t0 = time.perf_counter()
     run = run_task(
         task,
         units,
@@ -45,7 +47,29 @@ def eval_steps_per_s(
         max_episode_steps=steps,
         env_kwargs=ALL_CAMERAS if build_all else None,
     )
-    return run.timings.env_steps / (time.perf_counter() - t0)
+    return run.timings.env_steps / run.timings.wall_s  # stepping only: env start-up is not in wall_s
+
+
+def sim_steps_per_s(task: str, steps: int, image_size: int, build_all: bool) -> float:
+    """One in-process env (no workers, no policy): what the camera costs per step by itself."""
+    import numpy as np
+
+    from hifvla_ms.envs.sim import ManiSkillSim, SimConfig
+
+    cfg = SimConfig(
+        task, obs="rgb", cameras=("base",), image_size=image_size, env_kwargs=ALL_CAMERAS if build_all else {}
+    )
+    sim = ManiSkillSim(cfg)
+    try:
+        sim.reset(np.array([0]))
+        action = np.zeros((1, len(sim.action_low)), dtype=np.float32)
+        sim.step(action)  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            sim.step(action)
+        return steps / (time.perf_counter() - t0)
+    finally:
+        sim.close()
 
 
 def collect_steps_per_s(task: str, episodes: int, num_envs: int, image_size: int, build_all: bool) -> float:
@@ -88,6 +112,9 @@ def main() -> None:
     got: dict[tuple[str, bool], list[float]] = {}
     for _ in range(args.repeats):
         for build_all in (True, False):
+            got.setdefault(("env step", build_all), []).append(
+                sim_steps_per_s(args.task, args.steps, args.image_size, build_all)
+            )
             got.setdefault(("eval", build_all), []).append(
                 eval_steps_per_s(
                     args.task, args.episodes, args.num_envs, args.steps, args.image_size, build_all
@@ -101,7 +128,7 @@ def main() -> None:
         f"medians of {args.repeats} alternating runs"
     )
     print(f"{'pipeline':<8} {'all cameras':>12} {'requested only':>15} {'speed-up':>9}   (env-steps/s)")
-    for pipeline in ("eval", "collect"):
+    for pipeline in ("env step", "eval", "collect"):
         before = statistics.median(got[(pipeline, True)])
         after = statistics.median(got[(pipeline, False)])
         print(f"{pipeline:<8} {before:>12.1f} {after:>15.1f} {after / before:>8.2f}x")
