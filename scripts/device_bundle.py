@@ -343,44 +343,40 @@ def _placeholder_wheel(dest: Path, name: str, version: str) -> None:
         z.writestr(f"{dist}.dist-info/RECORD", "")
 
 
+def dry_run(bundle: Path) -> tuple[bool, str]:
+    """Whether `pip install --dry-run --no-index` of every wheel in `bundle` resolves for CPython 3.12
+    on Linux from `bundle` plus placeholder wheels of the device's packages; and pip's output."""
+    with tempfile.TemporaryDirectory() as tmp:
+        device = Path(tmp) / "device"
+        device.mkdir()
+        for name in sorted(DEVICE_PACKAGES | set(PROVIDED_AS)):
+            _placeholder_wheel(device, name, _device_version(name))
+        cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--no-index", "--only-binary=:all:"]
+        cmd += ["--python-version", "3.12", "--implementation", "cp", "--target", str(Path(tmp) / "target")]
+        cmd += ["--find-links", str(bundle), "--find-links", str(device)]
+        for p in PLATFORMS:
+            cmd += ["--platform", p]
+        got = subprocess.run(
+            cmd + [str(w) for w in sorted(bundle.glob("*.whl"))], capture_output=True, text=True
+        )
+    out = "\n".join(
+        line for line in (got.stdout + got.stderr).splitlines() if not line.startswith("WARNING: Location")
+    )
+    return got.returncode == 0, out
+
+
 def check() -> int:
     wheels = sorted(BUNDLE.glob("*.whl"))
     if not wheels:
         print(f"error: {BUNDLE} holds no wheels; run `make device-bundle` first", file=sys.stderr)
         return 2
     bundled = {norm(p.name.split("-")[0]) for p in wheels}
-    with tempfile.TemporaryDirectory() as tmp:
-        device = Path(tmp) / "device"
-        device.mkdir()
-        for name in sorted(DEVICE_PACKAGES | set(PROVIDED_AS)):
-            _placeholder_wheel(device, name, _device_version(name))
-        cmd = [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--dry-run",
-            "--no-index",
-            "--only-binary=:all:",
-            "--python-version",
-            "3.12",
-            "--implementation",
-            "cp",
-            "--find-links",
-            str(BUNDLE),
-            "--find-links",
-            str(device),
-            "--target",
-            str(Path(tmp) / "target"),
-        ]
-        for p in PLATFORMS:
-            cmd += ["--platform", p]
-        got = subprocess.run(cmd + [str(w) for w in wheels], capture_output=True, text=True)
-        if got.returncode != 0:
-            print(got.stdout[-3000:] + got.stderr[-3000:], file=sys.stderr)
-            print("error: the bundle's closure does not resolve offline", file=sys.stderr)
-            return 1
-        print(got.stdout.strip().splitlines()[-1])
+    ok, out = dry_run(BUNDLE)
+    if not ok:
+        print(out[-3000:], file=sys.stderr)
+        print("error: the bundle's closure does not resolve offline", file=sys.stderr)
+        return 1
+    print(next((line for line in out.splitlines() if line.startswith("Would install")), out.splitlines()[-1]))
     scan = imported_distributions(CHECK_MODULES, hide=OPTIONAL)
     missing = sorted(d for d in scan if d not in bundled and not on_device(d) and d != "hifvla-ms")
     if missing:
