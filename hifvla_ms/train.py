@@ -318,6 +318,11 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=3e-4)
+    d = TrainConfig  # defaults come from the config dataclass, spelled once there
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW (default: %(default)s)")
+    p.add_argument(
+        "--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (default: %(default)s)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--log-every", type=int, default=10)
@@ -336,6 +341,18 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     p.add_argument("--dagger-rounds", type=int, default=1)
     p.add_argument("--dagger-steps", type=int, default=100)
     p.add_argument("--dagger-frames", type=int, default=256)
+    p.add_argument(
+        "--dagger-fraction",
+        type=float,
+        default=d.dagger_fraction,
+        help="share of each batch drawn from the DAgger replay buffer (default: %(default)s)",
+    )
+    p.add_argument(
+        "--dagger-buffer-size",
+        type=int,
+        default=d.dagger_buffer_size,
+        help="DAgger replay buffer capacity in samples (default: %(default)s)",
+    )
     p.add_argument("--backend", choices=("auto", "cpu", "gpu"), default="auto", help="DAgger env backend")
     a = p.parse_args(argv)
     if a.dagger:
@@ -375,6 +392,8 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
         steps=a.steps,
         batch_size=a.batch_size,
         lr=a.lr,
+        weight_decay=a.weight_decay,
+        grad_clip=a.grad_clip,
         seed=a.seed,
         resume=a.resume,
         log_every=a.log_every,
@@ -388,6 +407,8 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
         dagger_rounds=a.dagger_rounds,
         dagger_steps=a.dagger_steps,
         dagger_frames=a.dagger_frames,
+        dagger_fraction=a.dagger_fraction,
+        dagger_buffer_size=a.dagger_buffer_size,
         backend=a.backend,
     )
 

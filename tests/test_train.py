@@ -102,6 +102,34 @@ def test_cli_parses():
     assert cfg.model_overrides == {"dim": 96}
 
 
+def test_optimiser_and_dagger_mixing_flags_reach_the_config_with_the_dataclass_defaults():
+    base = ["--data", "d", "--out", "r"]
+    default = parse_args(base)
+    assert (default.weight_decay, default.grad_clip, default.dagger_fraction, default.dagger_buffer_size) == (
+        TrainConfig.weight_decay,
+        TrainConfig.grad_clip,
+        TrainConfig.dagger_fraction,
+        TrainConfig.dagger_buffer_size,
+    )
+    flags = [
+        "--weight-decay",
+        "0",
+        "--grad-clip",
+        "0.5",
+        "--dagger-fraction",
+        "0.25",
+        "--dagger-buffer-size",
+        "64",
+    ]
+    cfg = parse_args(base + flags)
+    assert (cfg.weight_decay, cfg.grad_clip, cfg.dagger_fraction, cfg.dagger_buffer_size) == (
+        0.0,
+        0.5,
+        0.25,
+        64,
+    )
+
+
 def test_dagger_round_adds_expert_labels_from_policy_states(data, tmp_path):
     from hifvla_ms.train import build_model, train_step
     from hifvla_ms.training.data import OfflineBatches
