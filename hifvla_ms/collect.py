@@ -3,11 +3,13 @@
     python -m hifvla_ms.collect --task PressButtonsInOrder-v1[,CoverAndStack-v1,...] | --recipe default
         --num-episodes N --num-envs K --backend auto|cpu|gpu --obs rgb|state --cameras base,hand
         --image-size 256 --motion mpeg4|h264|blockmatch|none --seed S --out DIR
-        [--resume] [--keep-failed] [--policy expert|random]
+        [--resume] [--keep-failed] [--policy expert|random] [--ray [ADDRESS] --ray-shards K]
 
 A TorchRL `Collector` drives the batched env (`hifvla_ms.envs.make_env`) with the policy as a
 TensorDict module; finished episodes are written durably one by one (see `hifvla_ms.data.writer`)
-and consolidated into `DIR/<task>.h5` + `DIR/<task>.json` at the end of each task.
+and consolidated into `DIR/<task>.h5` + `DIR/<task>.json` at the end of each task. With `--ray`,
+K Ray actors collect with disjoint seeds and stream their episodes to the same writer
+(`hifvla_ms.data.ray_collect`).
 """
 
 from __future__ import annotations
@@ -16,16 +18,21 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from hifvla_ms.data.episode import EpisodeBuilder
+from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
+from hifvla_ms.data.ray_collect import RayShardsFailed
 from hifvla_ms.data.writer import DatasetWriter
+from hifvla_ms.distributed import add_ray_flags, shard_backend
 from hifvla_ms.specs import expand_task_keys, merge_spec_and_flags, resolve_task_key, task_file_stem
 
 CONTROL_MODE = "pd_ee_delta_pose"
@@ -51,6 +58,9 @@ class CollectConfig:
     expert_noise: float = 0.0
     max_attempts_factor: int = 3
     frames_per_env_per_batch: int = 16
+    ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
+    ray_shards: int = 2
+    ray_retries: int = 1
 
     def __post_init__(self) -> None:
         self.tasks = expand_task_keys(self.tasks)  # "all" -> every registered task
@@ -78,14 +88,23 @@ class CollectConfig:
                         f"no scripted expert for {task_id}; experts exist for {', '.join(sorted(EXPERTS))} "
                         "(or collect it with --policy random)"
                     )
+        if self.ray is not None:
+            if self.ray_shards < 1 or self.ray_retries < 0:
+                raise ValueError("--ray-shards must be >= 1 and --ray-retries >= 0")
+            from hifvla_ms.distributed import require_ray
+
+            require_ray()  # RayUnavailableError says how to install it
 
 
 class SeedSchedule:
-    """Episode seeds `base, base+1, ...` in reset order, skipping seeds a previous run already used."""
+    """Episode seeds `base, base+stride, ...` in reset order, skipping seeds a previous run already used.
 
-    def __init__(self, base: int, used: set[int]):
+    Ray shard i of k uses `base + i` with stride k, so no two shards ever draw the same seed."""
+
+    def __init__(self, base: int, used: set[int], stride: int = 1):
         self.next = base
         self.used = used
+        self.stride = stride
 
     def __call__(self, count: int) -> np.ndarray:
         out = []
@@ -93,7 +112,7 @@ class SeedSchedule:
             if self.next not in self.used:
                 out.append(self.next)
                 self.used.add(self.next)
-            self.next += 1
+            self.next += self.stride
         return np.asarray(out, dtype=np.int64)
 
 
@@ -129,23 +148,11 @@ def env_info(
     )
 
 
-def collect_task(cfg: CollectConfig, task_key: str) -> dict:
-    """Collect `cfg.num_episodes` kept episodes of `task_key` (`Task-v1` or `Task-v1:variant`) into
-    `cfg.out/<stem>.h5`; return its summary."""
-    from torchrl.collectors import Collector
-
+def open_task_env(cfg: CollectConfig, task_key: str, schedule: SeedSchedule | None = None):
+    """The batched env of `task_key` as collection records it (env states on), seeds from `schedule`."""
     from hifvla_ms.envs import make_env
 
-    out = Path(cfg.out)
     task_id, task_kwargs = resolve_task_key(task_key)
-    stem = task_file_stem(task_key)
-    h5_path = out / f"{stem}.h5"
-    shard_dir = out / ".shards" / stem
-    if not cfg.resume and (h5_path.exists() or any(shard_dir.glob("seed_*.h5"))):
-        raise FileExistsError(
-            f"{out} already holds episodes of {task_id}; pass --resume to continue that dataset, "
-            "or choose another --out"
-        )
     env = make_env(
         task_id,
         num_envs=cfg.num_envs,
@@ -158,14 +165,87 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
         record_env_states=True,
         **task_kwargs,
     )
+    if schedule is not None:
+        env.set_seed_schedule(schedule)
+    return env
+
+
+def iter_attempts(cfg: CollectConfig, task_id: str, env, stats: dict) -> Iterator[list[EpisodeRecord]]:
+    """The attempts of the policy on `env` that finish in each batch of a TorchRL `Collector`, in the
+    order they end. `stats["env_steps"]` counts the steps taken. Closing the generator stops it."""
+    from torchrl.collectors import Collector
+
+    policy = _make_policy(cfg, task_id, cfg.num_envs, env.device)
+    builders = [
+        EpisodeBuilder(
+            task_id, CONTROL_MODE, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.obs == "state"
+        )
+        for _ in range(cfg.num_envs)
+    ]
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.num_envs * cfg.frames_per_env_per_batch,
+        total_frames=-1,
+        # Each step's data goes to the CPU once, batched over envs (a no-op on the CPU
+        # backend), so the per-env episode assembly below never reads device tensors.
+        storing_device="cpu",
+        auto_register_policy_transforms=False,
+    )
+    try:
+        for batch in collector:
+            n_env, n_t = batch.batch_size[:2]
+            stats["env_steps"] = stats.get("env_steps", 0) + n_env * n_t
+            records = [builders[i].add(batch[i, t]) for t in range(n_t) for i in range(n_env)]
+            yield [r for r in records if r is not None]
+    finally:
+        collector.shutdown()
+
+
+def shard_attempts(
+    cfg: CollectConfig, task_key: str, shard: int, num_shards: int, used: set[int]
+) -> Iterator[EpisodeRecord]:
+    """The attempts of Ray shard `shard` of `num_shards` (runs inside its actor): its own env with
+    seeds `cfg.seed + shard + k * num_shards` not in `used`; kept episodes get their motion here."""
+    task_id, _ = resolve_task_key(task_key)
+    env = open_task_env(
+        replace(cfg, backend=shard_backend(cfg.backend)),
+        task_key,
+        SeedSchedule(cfg.seed + shard, set(used), stride=num_shards),
+    )
+    try:
+        for batch in iter_attempts(cfg, task_id, env, {}):
+            for record in batch:
+                if record.succeeded or cfg.keep_failed:
+                    attach_motion(record, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.motion)
+                yield record
+    finally:
+        env.close()
+
+
+def collect_task(cfg: CollectConfig, task_key: str) -> dict:
+    """Collect `cfg.num_episodes` kept episodes of `task_key` (`Task-v1` or `Task-v1:variant`) into
+    `cfg.out/<stem>.h5`; return its summary. With `cfg.ray` set, the attempts run on Ray shards."""
+    out = Path(cfg.out)
+    task_id, task_kwargs = resolve_task_key(task_key)
+    stem = task_file_stem(task_key)
+    h5_path = out / f"{stem}.h5"
+    shard_dir = out / ".shards" / stem
+    if not cfg.resume and (h5_path.exists() or any(shard_dir.glob("seed_*.h5"))):
+        raise FileExistsError(
+            f"{out} already holds episodes of {task_id}; pass --resume to continue that dataset, "
+            "or choose another --out"
+        )
+    env = None if cfg.ray is not None else open_task_env(cfg, task_key)
+    backend = shard_backend(cfg.backend) if env is None else env.backend
     writer = DatasetWriter(
         out,
         task_id,
         env_info(
             cfg,
             task_id,
-            env.max_episode_steps,
-            "physx_cuda" if env.backend == "gpu" else "physx_cpu",
+            env.max_episode_steps if env is not None else gym.spec(task_id).max_episode_steps,
+            "physx_cuda" if backend == "gpu" else "physx_cpu",
             task_kwargs,
         ),
         meta=dict(collect_config={k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}),
@@ -175,19 +255,13 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
         writer.consolidate()  # absorb episodes a killed run left in shards
     attempts_log = writer.attempts()
     kept_seeds = writer.kept_seeds()
-    schedule = SeedSchedule(cfg.seed, writer.used_seeds())
-    env.set_seed_schedule(schedule)
+    used = writer.used_seeds()
     attempt = max([a["attempt"] for a in attempts_log], default=-1) + 1
     kept = len(kept_seeds)
     max_attempts = cfg.num_episodes * cfg.max_attempts_factor + cfg.num_envs
-    policy = _make_policy(cfg, task_id, cfg.num_envs, env.device)
-    builders = [
-        EpisodeBuilder(
-            task_id, CONTROL_MODE, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.obs == "state"
-        )
-        for _ in range(cfg.num_envs)
-    ]
-    new_attempts = successes = env_steps = 0
+    stats: dict = {"env_steps": 0}
+    per_node: dict[str, int] = {}
+    new_attempts = successes = 0
     motion_s = 0.0
     t0 = time.perf_counter()
     bar = tqdm(
@@ -198,52 +272,61 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
         dynamic_ncols=True,
         file=sys.stderr,
     )
-    collector = None
+    source = None
     try:
         if kept < cfg.num_episodes:
-            collector = Collector(
-                env,
-                policy,
-                frames_per_batch=cfg.num_envs * cfg.frames_per_env_per_batch,
-                total_frames=-1,
-                # Each step's data goes to the CPU once, batched over envs (a no-op on the CPU
-                # backend), so the per-env episode assembly below never reads device tensors.
-                storing_device="cpu",
-                auto_register_policy_transforms=False,
-            )
-            for batch in collector:
-                n_env, n_t = batch.batch_size[:2]
-                env_steps += n_env * n_t
-                for t in range(n_t):
-                    for i in range(n_env):
-                        record = builders[i].add(batch[i, t])
-                        if record is None:
-                            continue
-                        keep = record.succeeded or cfg.keep_failed
-                        successes += record.succeeded
-                        new_attempts += 1
-                        written = keep and kept < cfg.num_episodes
-                        if written:
-                            m0 = time.perf_counter()
+            if env is not None:
+                env.set_seed_schedule(SeedSchedule(cfg.seed, used))
+                source = iter_attempts(cfg, task_id, env, stats)
+                batches = source
+            else:
+                from hifvla_ms.data.ray_collect import ray_attempts
+
+                source = ray_attempts(
+                    partial(shard_attempts, cfg, task_key),
+                    used,
+                    per_node,
+                    address=cfg.ray,
+                    num_shards=cfg.ray_shards,
+                    backend=cfg.backend,
+                    num_envs=cfg.num_envs,
+                    retries=cfg.ray_retries,
+                )
+                batches = ([record] for record in source)  # a Ray shard's episodes arrive one by one
+            for batch in batches:
+                for record in batch:
+                    if env is None:
+                        stats["env_steps"] += len(record.actions)
+                    keep = record.succeeded or cfg.keep_failed
+                    successes += record.succeeded
+                    new_attempts += 1
+                    written = keep and kept < cfg.num_episodes
+                    if written:
+                        m0 = time.perf_counter()
+                        if not record.motion:  # Ray shards attach motion on their node
                             attach_motion(record, tuple(cfg.cameras) if cfg.obs == "rgb" else (), cfg.motion)
-                            motion_s += time.perf_counter() - m0
-                            writer.write_episode(record, attempt)
-                            kept += 1
-                            bar.update(1)
-                        dropped = None if written else ("quota" if keep else "failed")
-                        writer.log_attempt(record.seed, attempt, record.succeeded, written, dropped)
-                        attempt += 1
-                elapsed = time.perf_counter() - t0
+                        motion_s += time.perf_counter() - m0
+                        writer.write_episode(record, attempt)
+                        kept += 1
+                        bar.update(1)
+                    dropped = None if written else ("quota" if keep else "failed")
+                    writer.log_attempt(record.seed, attempt, record.succeeded, written, dropped)
+                    attempt += 1
                 bar.set_postfix(
-                    success=f"{successes / max(new_attempts, 1):.0%}", steps_s=f"{env_steps / elapsed:.1f}"
+                    success=f"{successes / max(new_attempts, 1):.0%}",
+                    steps_s=f"{stats['env_steps'] / (time.perf_counter() - t0):.1f}",
                 )
                 if kept >= cfg.num_episodes or new_attempts >= max_attempts:
                     break
+    except RayShardsFailed as exc:  # what the other shards delivered is written; --resume goes on
+        print(f"warning: {task_key}: Ray collection shards failed: {exc}", file=sys.stderr)
     finally:
         bar.close()
-        if collector is not None:
-            collector.shutdown()
-        env.close()
+        if source is not None:
+            source.close()
+        if env is not None:
+            env.close()
+    env_steps = stats["env_steps"]
     total = writer.consolidate()
     wall = time.perf_counter() - t0
     if kept < cfg.num_episodes:
@@ -263,6 +346,7 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
         env_steps_per_s=round(env_steps / wall, 2) if wall else None,
         episodes_per_min=round(new_attempts / wall * 60, 2) if wall else None,
         motion_s=round(motion_s, 3),
+        per_node=per_node or None,  # attempts per Ray node
         path=str(h5_path),
     )
 
@@ -326,6 +410,7 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     parser.add_argument("--keep-failed", action="store_true", default=None)
     parser.add_argument("--policy", choices=("expert", "random"))
     parser.add_argument("--expert-noise", type=float)
+    add_ray_flags(parser, "collect")
     args = parser.parse_args(argv)
     if not args.recipe and not args.task:
         parser.error("give --task T[,T...] or --recipe NAME (e.g. --recipe default)")
@@ -343,6 +428,9 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
         keep_failed=args.keep_failed,
         policy=args.policy,
         expert_noise=args.expert_noise,
+        ray=args.ray,
+        ray_shards=args.ray_shards,
+        ray_retries=args.ray_retries,
     )
     values = merge_spec_and_flags(
         parser, "collectors", args.recipe, "collect", set(CollectConfig.__dataclass_fields__), flags
@@ -352,7 +440,7 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     cfg.out = Path(cfg.out)
     try:
         cfg.validate()
-    except ValueError as exc:  # includes UnknownTaskError, which lists the known ids
+    except (ValueError, RuntimeError) as exc:  # UnknownTaskError lists the known ids; Ray missing
         parser.error(str(exc))
     return cfg
 

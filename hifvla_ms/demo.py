@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             out=eval_dir,
             video=1,
             image_size=cfg.image_size,
+            overwrite=True,  # the demo always starts from scratch
             command="hifvla_ms.demo (expert on the default suite)",
         )
     )
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
             num_envs=cfg.num_envs,
             backend=cfg.backend,
             out=args.out / "eval_hif",
+            overwrite=True,  # the demo always starts from scratch
             command="hifvla_ms.demo (100-step hif on the default suite)",
         )
     )

@@ -3,12 +3,16 @@
     python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
-        [--video K] [--record] [--shard i/k]
+        [--video K] [--record] [--shard i/k] [--resume | --overwrite]
+        [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
+    python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
     python -m hifvla_ms.eval compare DIR_A DIR_B [--metric success|subgoals>=K]
     python -m hifvla_ms.eval merge DIR... --out DIR
 
 A task may name a suite variant as `Task-v1:variant` (e.g. `PressButtonsInOrder-v1:no_cue`).
-Outputs: DIR/results.json (schema in eval/README.md), DIR/report.md, DIR/success.png,
+Every finished episode is appended at once to DIR/episodes.jsonl (fsynced): a killed run loses only
+the episodes that were running, and `--resume` finishes it. An existing DIR needs `--resume` or
+`--overwrite`. Outputs: DIR/results.json (schema in eval/README.md), DIR/report.md, DIR/success.png,
 DIR/videos/*.mp4 (--video), DIR/rollouts/ (--record, the dataset format the viewer opens).
 """
 
@@ -24,13 +28,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from hifvla_ms.distributed import add_ray_flags
+from hifvla_ms.evaluation.durable import OutputExistsError, ResumeMismatchError
 from hifvla_ms.evaluation.results import (
-    SCHEMA_VERSION,
     ResultsError,
-    aggregate,
     compare_results,
     git_commit,
-    latency_section,
     merge_results,
     versions,
 )
@@ -60,6 +63,11 @@ class EvalConfig:
     history_kinds: list[str] = field(default_factory=lambda: ["motion", "frames"])
     sweep_episodes: int = 2
     command: str = ""
+    ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
+    ray_shards: int = 2
+    ray_retries: int = 1
+    resume: bool = False  # skip the episode units already on record in `out`
+    overwrite: bool = False  # replace an earlier evaluation in `out` (deletes only its outputs)
 
 
 def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
@@ -103,6 +111,11 @@ def policy_factory(spec: str, task_id: str, seed: int, device: str = "auto"):
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
+def policy_for_task(spec: str, seed: int, task_id: str):
+    """`policy_factory` with the task last: what a Ray shard calls, inside its actor, per task row."""
+    return policy_factory(spec, task_id, seed)
+
+
 def policy_id(spec: str) -> str:
     return (
         spec
@@ -111,40 +124,89 @@ def policy_id(spec: str) -> str:
     )
 
 
+def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
+    """(`results.json` `config` section, identity checked by `--resume`) of a run."""
+    from hifvla_ms.evaluation.durable import IDENTITY_KEYS
+
+    i, k = cfg.shard
+    config = dict(
+        command=cfg.command,
+        policy=cfg.policy,
+        policy_id=policy_id(cfg.policy),
+        suite=cfg.suite,
+        tasks=[r[0] for r in rows],
+        episodes_per_task=cfg.episodes_per_task,
+        num_envs=cfg.num_envs,
+        backend=cfg.backend,
+        seed=cfg.seed,
+        shard=f"{i}/{k}" if k > 1 else None,
+        image_size=cfg.image_size,
+        max_episode_steps=cfg.max_episode_steps,
+        warmup_calls=cfg.warmup_calls,
+        units=units,
+        ray=dict(address=cfg.ray, shards=cfg.ray_shards, retries=cfg.ray_retries) if cfg.ray else None,
+        versions=versions(),
+        git_commit=git_commit(),
+    )
+    return config, {key: config[key] for key in IDENTITY_KEYS}
+
+
 def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
     """Run the evaluation described by `cfg`; write DIR/results.json and friends; return the results.
 
-    `on_episode_done(EpisodeResult)`, if given, is called as each episode finishes.
+    Each finished episode is appended to DIR/episodes.jsonl at once (`hifvla_ms.evaluation.durable`);
+    with `cfg.resume` the units on record are skipped. `on_episode_done(EpisodeResult)`, if given, is
+    called as each episode finishes.
     """
     from hifvla_ms.data.motion import attach_motion
     from hifvla_ms.data.writer import DatasetWriter
-    from hifvla_ms.evaluation.report import plot_success, write_report
+    from hifvla_ms.evaluation.durable import done_units, open_record, task_segment, write_outputs
     from hifvla_ms.evaluation.runner import run_task
     from hifvla_ms.evaluation.video import tile, write_mp4
 
+    if cfg.ray is not None and (cfg.video or cfg.record):
+        raise ValueError("--video and --record are not supported with --ray yet: run them without --ray")
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     rows = resolve_tasks(cfg)
     i, k = cfg.shard
     units = [(key, idx) for key, _, _, seeds in rows for idx in range(len(seeds))][i::k]
-    total = len(units)
-    bar = tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True, file=sys.stderr)
-    per_task: dict[str, list[dict]] = {}
-    calls, motion_s, motion_calls, env_steps = [], 0.0, 0, 0
+    config, identity = run_config(cfg, rows, len(units))
+    record = open_record(out, config, identity, resume=cfg.resume, overwrite=cfg.overwrite)
+    done = done_units(out) if cfg.resume else set()
+    todo = [u for u in units if u not in done]
+    bar = tqdm(
+        total=len(units),
+        initial=len(units) - len(todo),
+        desc="episodes",
+        unit="ep",
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
+    env_steps, episodes = 0, 0
     t0 = time.perf_counter()
     successes = 0
 
-    def on_episode(res) -> None:
-        nonlocal successes
+    def on_episode(key: str, res) -> None:
+        nonlocal successes, episodes
+        record.append_episode(key, res.to_dict())  # durable before it is counted
+        episodes += 1
         successes += res.success_once
         bar.update(1)
-        bar.set_postfix(task=res.task.split("-")[0][:14], success=f"{successes / max(bar.n, 1):.0%}")
+        bar.set_postfix(task=key.split("-")[0][:14], success=f"{successes / max(episodes, 1):.0%}")
         if on_episode_done is not None:
             on_episode_done(res)
 
+    def on_segment(segment: dict) -> None:
+        nonlocal env_steps
+        record.append_segment(segment)
+        env_steps += segment.get("env_steps", 0)
+
     try:
-        for key, task_id, kwargs, seeds in rows:
-            mine = [(idx, seeds[idx]) for kk, idx in units if kk == key]
+        if cfg.ray is not None:
+            _evaluate_on_ray(cfg, rows, todo, on_episode, on_segment)
+        in_process = rows if cfg.ray is None else []  # with --ray the shards ran every row
+        for key, task_id, kwargs, seeds in in_process:
+            mine = [(idx, seeds[idx]) for kk, idx in todo if kk == key]
             if not mine:
                 continue
             run = run_task(
@@ -159,15 +221,9 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                 record=cfg.record,
                 warmup_calls=cfg.warmup_calls,
                 max_episode_steps=cfg.max_episode_steps,
-                on_episode=on_episode,
+                on_episode=lambda res, key=key: on_episode(key, res),
             )
-            for r in run.results:
-                r.task = key
-            per_task[key] = [r.to_dict() for r in run.results]
-            calls += run.timings.policy_call_s
-            motion_s += run.timings.motion_s
-            motion_calls += run.timings.motion_calls
-            env_steps += run.timings.env_steps
+            on_segment(task_segment(key, run.timings, len(run.results)))
             if run.video_frames:
                 clips = [run.video_frames[idx] for idx in sorted(run.video_frames)]
                 write_mp4(tile(clips), out / "videos" / f"{task_file_stem(key)}.mp4")
@@ -190,42 +246,17 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                     )
                     writer.write_episode(rec, n)
                 writer.consolidate()
+        wall = time.perf_counter() - t0
+        record.append_segment(
+            dict(kind="session", wall_s=round(wall, 3), episodes=episodes, env_steps=env_steps)
+        )
     finally:
         bar.close()
-    wall = time.perf_counter() - t0
-    tasks, overall = aggregate(per_task)
-    n_eps = sum(len(v) for v in per_task.values())
-    results = dict(
-        schema_version=SCHEMA_VERSION,
-        config=dict(
-            command=cfg.command,
-            policy=cfg.policy,
-            policy_id=policy_id(cfg.policy),
-            suite=cfg.suite,
-            tasks=[r[0] for r in rows],
-            episodes_per_task=cfg.episodes_per_task,
-            num_envs=cfg.num_envs,
-            backend=cfg.backend,
-            seed=cfg.seed,
-            shard=f"{i}/{k}" if k > 1 else None,
-            versions=versions(),
-            git_commit=git_commit(),
-        ),
-        tasks=tasks,
-        overall=overall,
-        latency=latency_section(calls, motion_s, motion_calls, cfg.warmup_calls),
-        throughput=dict(
-            env_steps=env_steps,
-            wall_s=round(wall, 3),
-            env_steps_per_s=round(env_steps / wall, 3),
-            episodes_per_min=round(n_eps / wall * 60, 3),
-        ),
-    )
     if cfg.history_sweep:
-        from hifvla_ms.evaluation.report import plot_latency_sweep
+        from hifvla_ms.evaluation.durable import write_json_atomic
         from hifvla_ms.evaluation.sweep import run_sweep
 
-        results["sweep"] = run_sweep(
+        sweep = run_sweep(
             cfg.policy,
             cfg.history_kinds,
             cfg.history_sweep,
@@ -235,14 +266,36 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             cfg.backend,
             cfg.warmup_calls,
         )
-        plot_latency_sweep(results["sweep"], out / "latency_vs_history.png")
-    (out / "timings.json").write_text(
-        json.dumps(dict(policy_call_s=calls, motion_s=motion_s, motion_calls=motion_calls))
+        write_json_atomic(out / "sweep.json", sweep)
+    return write_outputs(out)
+
+
+def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_segment) -> None:
+    """The units in `todo` as `cfg.ray_shards` Ray actors (`hifvla_ms.evaluation.ray_shards`)."""
+    from functools import partial
+
+    from hifvla_ms.evaluation.ray_shards import TaskUnits, run_shards
+
+    work = [
+        TaskUnits(key, task_id, kwargs, [(idx, seeds[idx]) for kk, idx in todo if kk == key])
+        for key, task_id, kwargs, seeds in rows
+    ]
+    run_shards(
+        [w for w in work if w.units],
+        partial(policy_for_task, cfg.policy, cfg.seed),
+        dict(
+            image_size=cfg.image_size,
+            warmup_calls=cfg.warmup_calls,
+            max_episode_steps=cfg.max_episode_steps,
+        ),
+        on_episode,
+        on_segment,
+        address=cfg.ray,
+        num_shards=cfg.ray_shards,
+        backend=cfg.backend,
+        num_envs=cfg.num_envs,
+        retries=cfg.ray_retries,
     )
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    plot_success(results, out / "success.png")
-    write_report(results, out)
-    return results
 
 
 def _parse_shard(text: str) -> tuple[int, int]:
@@ -281,6 +334,13 @@ def parse_args(argv: list[str]) -> EvalConfig:
         "--record", action="store_true", default=None, help="save rollouts in the dataset format"
     )
     parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
+    add_ray_flags(parser, "run the shards")
+    parser.add_argument(
+        "--resume", action="store_true", help="finish the evaluation in --out: skip the episodes on record"
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace the evaluation in --out (deletes its outputs)"
+    )
     parser.add_argument(
         "--history-sweep", help="e.g. 0,1,2,4,8: latency against history length (checkpoints)"
     )
@@ -306,17 +366,34 @@ def parse_args(argv: list[str]) -> EvalConfig:
         history_sweep=[int(h) for h in args.history_sweep.split(",")] if args.history_sweep else None,
         history_kinds=args.history_kind.split(",") if args.history_kind else None,
         sweep_episodes=args.sweep_episodes,
+        ray=args.ray,
+        ray_shards=args.ray_shards,
+        ray_retries=args.ray_retries,
     )
     values = merge_spec_and_flags(
         parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags
     )
     if not values.get("policy"):
         parser.error("give --policy expert|random|CKPT|ws://HOST:PORT")
+    values.update(resume=args.resume, overwrite=args.overwrite)
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite contradict each other: give one")
     cfg = EvalConfig(**values)
     cfg.out = Path(cfg.out)
     cfg.command = "python -m hifvla_ms.eval " + shlex.join(argv)
     if cfg.episodes_per_task < 1 or cfg.num_envs < 1:
         parser.error("--episodes-per-task and --num-envs must be >= 1")
+    if cfg.ray is not None:
+        if cfg.ray_shards < 1 or cfg.ray_retries < 0:
+            parser.error("--ray-shards must be >= 1 and --ray-retries >= 0")
+        if cfg.video or cfg.record:
+            parser.error("--video and --record are not supported with --ray yet: run them without --ray")
+        from hifvla_ms.distributed import RayUnavailableError, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailableError as exc:
+            parser.error(str(exc))
     if cfg.history_sweep and (cfg.policy in ("expert", "random") or "://" in cfg.policy):
         parser.error(
             "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
@@ -354,6 +431,20 @@ def main(argv: list[str] | None = None) -> int:
             if a.out:
                 a.out.write_text(json.dumps(cmp, indent=2))
             return 0
+        if argv[:1] == ["report"]:
+            p = argparse.ArgumentParser(
+                prog="python -m hifvla_ms.eval report",
+                description="rebuild results.json, report.md and the plots of DIR from its episode record",
+            )
+            p.add_argument("dir", type=Path)
+            a = p.parse_args(argv[1:])
+            from hifvla_ms.evaluation.durable import write_outputs
+
+            rebuilt = write_outputs(a.dir)
+            inc = rebuilt.get("incomplete")
+            note = f" (incomplete: {inc['on_record']}/{inc['units']}; finish with --resume)" if inc else ""
+            print(f"{rebuilt['overall']['episodes']} episodes{note} -> {a.dir / 'report.md'}")
+            return 0
         if argv[:1] == ["merge"]:
             p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval merge")
             p.add_argument("dirs", type=Path, nargs="+")
@@ -373,7 +464,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     cfg = parse_args(argv)
-    results = evaluate(cfg)
+    try:
+        results = evaluate(cfg)
+    except (OutputExistsError, ResumeMismatchError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     o = results["overall"]
     print(
         f"overall success {o['success_once']:.1%} [{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes"

@@ -62,6 +62,15 @@ def write_report(results: dict, out_dir: Path) -> Path:
         "",
         f"commit `{cfg.get('git_commit')}`, backend {cfg.get('backend')}, {cfg.get('num_envs')} envs",
         "",
+    ]
+    if results.get("incomplete"):
+        inc = results["incomplete"]
+        lines += [
+            f"**Incomplete:** {inc['on_record']} of {inc['units']} episodes on record; finish the run with "
+            "the same command plus `--resume`.",
+            "",
+        ]
+    lines += [
         "| task | episodes | success once | 95% CI | success at end | mean subgoals | chain rates (>=k) | mean length |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -86,6 +95,11 @@ def write_report(results: dict, out_dir: Path) -> Path:
         f"- motion extraction per env step: {lat['motion_ms']} ms",
         f"- {thr['env_steps_per_s']} env-steps/s, {thr['episodes_per_min']} episodes/min ({thr['wall_s']} s)",
     ]
+    for node, n in sorted(thr.get("per_node", {}).items()):
+        lines.append(
+            f"- node `{node}`: {n['episodes']} episodes, {n['env_steps']} env steps, "
+            f"{n['episodes_per_min']} episodes/min over {n['wall_s']} s with work running"
+        )
     if results.get("sweep"):
         lines += [
             "",
