@@ -128,3 +128,16 @@ def test_cli_rejects_resume_with_overwrite_and_report_without_record(tmp_path, c
     assert exc.value.code == 2 and "contradict" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nothing")]) == 1
     assert "output folder" in capsys.readouterr().err
+
+
+def test_ray_flag_without_ray_says_how_to_install(monkeypatch, capsys):
+    from hifvla_ms.collect import parse_args as collect_args
+    from hifvla_ms.eval import parse_args
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    with pytest.raises(SystemExit) as exc:
+        parse_args([*FLAGS, "--ray"])
+    assert exc.value.code == 2 and "pip install 'hifvla-ms[ray]'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        collect_args(["--task", BUTTONS, "--ray", "auto"])
+    assert exc.value.code == 2 and "pip install 'hifvla-ms[ray]'" in capsys.readouterr().err

@@ -56,11 +56,17 @@ def ray_attempts(
     import uuid
 
     ray = init_ray(address)
-    actor_cls = ray.remote(AttemptSource).options(
-        max_restarts=retries, max_task_retries=0, **shard_resources(backend, num_envs)
-    )
+    actor_cls = ray.remote(AttemptSource)
     run_id = uuid.uuid4().hex[:8]
-    actors = [actor_cls.options(name=f"{ACTOR_PREFIX}{run_id}-{i}").remote(source) for i in range(num_shards)]
+    actors = [
+        actor_cls.options(
+            name=f"{ACTOR_PREFIX}{run_id}-{i}",
+            max_restarts=retries,
+            max_task_retries=0,
+            **shard_resources(backend, num_envs),
+        ).remote(source)
+        for i in range(num_shards)
+    ]
     stop = threading.Event()
     seen = set(used)
     lock = threading.Lock()

@@ -118,15 +118,16 @@ def run_shards(
     cluster. `on_episode`/`on_segment` are called on the calling thread only, so they may write files.
     """
     ray = init_ray(address)
-    remote_cls = ray.remote(ShardRunner).options(
-        max_restarts=retries, max_task_retries=0, **shard_resources(backend, num_envs)
-    )
+    remote_cls = ray.remote(ShardRunner)
     shards = split_shards(work, num_shards)
     run_id = uuid.uuid4().hex[:8]
     actors = [
-        remote_cls.options(name=f"{ACTOR_PREFIX}{run_id}-{i}").remote(
-            make_policy_for, {**run_kwargs, "num_envs": num_envs, "backend": shard_backend(backend)}
-        )
+        remote_cls.options(
+            name=f"{ACTOR_PREFIX}{run_id}-{i}",
+            max_restarts=retries,
+            max_task_retries=0,
+            **shard_resources(backend, num_envs),
+        ).remote(make_policy_for, {**run_kwargs, "num_envs": num_envs, "backend": shard_backend(backend)})
         for i in range(len(shards))
     ]
 
