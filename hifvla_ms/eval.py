@@ -111,9 +111,9 @@ def policy_factory(spec: str, task_id: str, seed: int, device: str = "auto"):
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
-def policy_for_task(spec: str, seed: int, task_id: str):
+def policy_for_task(spec: str, seed: int, device: str, task_id: str):
     """`policy_factory` with the task last: what a Ray shard calls, inside its actor, per task row."""
-    return policy_factory(spec, task_id, seed)
+    return policy_factory(spec, task_id, seed, device)
 
 
 def policy_id(spec: str) -> str:
@@ -282,7 +282,13 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
     ]
     run_shards(
         [w for w in work if w.units],
-        partial(policy_for_task, cfg.policy, cfg.seed),
+        # A shard takes a GPU only when it reserved one (`--backend gpu`), so `auto` follows the backend.
+        partial(
+            policy_for_task,
+            cfg.policy,
+            cfg.seed,
+            cfg.device if cfg.device != "auto" else ("cuda" if cfg.backend == "gpu" else "cpu"),
+        ),
         dict(
             image_size=cfg.image_size,
             warmup_calls=cfg.warmup_calls,
