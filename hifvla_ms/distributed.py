@@ -95,3 +95,22 @@ def merge_streams(drivers: list[Callable[[Callable[[Any], None]], None]]) -> Ite
             running -= 1
         else:
             yield item
+
+
+def wait_until_alive(ray, actor, timeout_s: float = 300.0) -> bool:
+    """Block until a restarting actor answers `ready()`: True, or False once it is dead for good
+    (restarts used up) or `timeout_s` passed. A call sent while Ray restarts the actor fails at once
+    with `ActorUnavailableError`, which would burn a retry without running anything."""
+    import time
+
+    from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return bool(ray.get(actor.ready.remote(), timeout=30))
+        except (ActorUnavailableError, GetTimeoutError):
+            time.sleep(0.5)
+        except RayActorError:
+            return False
+    return False

@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator
 from functools import partial
 
 from hifvla_ms.data.episode import EpisodeRecord
-from hifvla_ms.distributed import describe_failure, init_ray, merge_streams, shard_resources
+from hifvla_ms.distributed import describe_failure, init_ray, merge_streams, shard_resources, wait_until_alive
 
 ACTOR_PREFIX = "hifvla-collect-shard-"
 
@@ -33,6 +33,9 @@ class AttemptSource:
 
     def __init__(self, source: Callable[[int, int, set[int]], Iterator[EpisodeRecord]]):
         self.source = source
+
+    def ready(self) -> bool:
+        return True
 
     def run(self, shard: int, num_shards: int, used: set[int]) -> Iterator[tuple[str, EpisodeRecord]]:
         for record in self.source(shard, num_shards, used):
@@ -74,7 +77,9 @@ def ray_attempts(
 
     def drive(index: int, actor, put) -> None:
         err = ""
-        for _ in range(retries + 1):
+        for attempt in range(retries + 1):
+            if attempt and not wait_until_alive(ray, actor):
+                break
             with lock:
                 skip = set(seen)
             try:

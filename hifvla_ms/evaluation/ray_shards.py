@@ -29,7 +29,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 
-from hifvla_ms.distributed import describe_failure, init_ray, merge_streams, shard_backend, shard_resources
+from hifvla_ms.distributed import (
+    describe_failure,
+    init_ray,
+    merge_streams,
+    shard_backend,
+    shard_resources,
+    wait_until_alive,
+)
 from hifvla_ms.evaluation.durable import INFRA_ERROR, task_segment
 from hifvla_ms.evaluation.runner import EpisodeResult
 
@@ -65,6 +72,9 @@ class ShardRunner:
     def __init__(self, make_policy_for: Callable, run_kwargs: dict):
         self.make_policy_for = make_policy_for
         self.run_kwargs = run_kwargs
+
+    def ready(self) -> bool:
+        return True
 
     def run(self, rows: list[TaskUnits]) -> Iterator[tuple[str, str, dict]]:
         """Yield ("episode", row key, EpisodeResult dict) as episodes finish, and ("segment", key, line)
@@ -135,6 +145,8 @@ def run_shards(
         pending = {(row.key, idx): seed for row in rows for idx, seed in row.units}
         error = ""
         for attempt in range(retries + 1):
+            if attempt and not wait_until_alive(ray, actor):
+                break  # the actor is gone for good: the rest are infra errors
             todo = [
                 TaskUnits(r.key, r.task_id, r.env_kwargs, [u for u in r.units if (r.key, u[0]) in pending])
                 for r in rows
