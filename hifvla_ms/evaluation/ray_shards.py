@@ -15,9 +15,11 @@ would rerun the whole call, episodes already on record included. Units still mis
 try come back as episodes with reason `infra_error` and the error in `detail`: they are counted and
 reported, never dropped, and `--resume` reruns them.
 
-Outcomes do not depend on the layout: a unit's seed is fixed by the suite, and each env is reset
-with it, so the same units give the same per-episode outcomes locally, by hand-run `--shard`, or
-on Ray with any shard count (for deterministic policies; see tests/test_eval_ray.py).
+Layout: a unit's seed is fixed by the suite and each env is reset with it, so Ray adds no
+difference of its own: K Ray shards give the per-episode outcomes of the same K-way split run by
+hand with `--shard`, and one shard those of the in-process run (tests/test_eval_ray.py). Across
+different shard counts, physx_cpu itself can move a subgoal step by one (a worker that ran other
+episodes first drifts slightly; ManiSkill's maintainers say the same of its determinism).
 """
 
 from __future__ import annotations
