@@ -240,10 +240,9 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                     ),
                     name=task_file_stem(key),
                 )
-                for n, rec in enumerate(run.records):
-                    attach_motion(
-                        rec, tuple(c.split("/")[1] for c in rec.obs if c.startswith("sensor_data/")), "mpeg4"
-                    )
+                for n, rec in enumerate(run.records):  # motion as the policy saw it (its source)
+                    cams = tuple(c.split("/")[1] for c in rec.obs if c.startswith("sensor_data/"))
+                    attach_motion(rec, cams, run.motion_source)
                     writer.write_episode(rec, n)
                 writer.consolidate()
         wall = time.perf_counter() - t0

@@ -35,7 +35,13 @@ from hifvla_ms.policies.checkpoint import (
 )
 from hifvla_ms.policies.models import HifPolicyModel, PolicyConfig, num_parameters
 from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
-from hifvla_ms.training.data import OfflineBatches, compute_stats, model_config_for
+from hifvla_ms.training.data import (
+    MotionSourceMismatch,
+    OfflineBatches,
+    check_motion_source,
+    compute_stats,
+    model_config_for,
+)
 
 
 @dataclass
@@ -61,6 +67,7 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 500
     max_episodes: int | None = None
+    allow_motion_mismatch: bool = False  # resume / mix data whose motion source differs
     num_threads: int | None = None
     device: str = "auto"  # where the model trains: auto (CUDA where present) | cpu | cuda
     # DAgger
@@ -90,6 +97,7 @@ def make_dataset(cfg: TrainConfig):
         cameras=cams,
         with_frames=PolicyConfig.get_choice_class(cfg.model).HISTORY_KIND == "frames",
         max_episodes=cfg.max_episodes,
+        allow_motion_mismatch=cfg.allow_motion_mismatch,
     )
 
 
@@ -170,6 +178,8 @@ def train(cfg: TrainConfig, dataset=None) -> Path:
     # -- model, optimizer, data sampler (restored on --resume) ---------------------------------
     resuming = cfg.resume and has_checkpoint(ckpt_dir)
     model = load_checkpoint(ckpt_dir, device) if resuming else build_model(cfg, dataset).to(device)
+    if resuming:  # the checkpoint's motion source must be the data's (a new model takes the data's)
+        check_motion_source(model.config.motion_source, dataset.motion_source, cfg.allow_motion_mismatch)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     keys = model.input_keys() + model.target_keys()
     offline = OfflineBatches(dataset, keys, model.stats.vocab, model.config.max_words, seed=cfg.seed)
@@ -335,6 +345,11 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
         default="auto",
         help="where the model trains (auto: CUDA where present)",
     )
+    p.add_argument(
+        "--allow-motion-mismatch",
+        action="store_true",
+        help="resume a checkpoint on (or mix) data whose motion source (mpeg4/h264/blockmatch) differs",
+    )
     p.add_argument("--dagger", action="store_true")
     p.add_argument("--task", default=None, help="DAgger env: Task-v1 or Task-v1:variant")
     p.add_argument("--num-envs", type=int, default=2)
@@ -401,6 +416,7 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
         max_episodes=a.max_episodes,
         num_threads=a.num_threads,
         device=a.device,
+        allow_motion_mismatch=a.allow_motion_mismatch,
         dagger=a.dagger,
         task=a.task,
         num_envs=a.num_envs,
@@ -421,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = parse_args(argv)
     try:
         ckpt = train(cfg)
-    except (DatasetError, CheckpointError, FileExistsError) as exc:
+    except (MotionSourceMismatch, DatasetError, CheckpointError, FileExistsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"checkpoint: {ckpt}")

@@ -14,6 +14,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from interop_helpers import maniskill_replay
 
 from hifvla_ms.collect import CollectConfig, collect, parse_args
 from hifvla_ms.data import DatasetError, validate_dataset
@@ -53,27 +54,10 @@ def test_collect_writes_a_valid_dataset(dataset):
             assert "NonTensor" not in g.attrs["instruction"] and len(g.attrs["instruction"]) > 10
 
 
-def test_maniskill_replay_tool_reproduces_success(dataset, capsys):
-    from mani_skill.trajectory.replay_trajectory import main as replay_main
-    from mani_skill.trajectory.replay_trajectory import parse_args as replay_args
-
-    import hifvla_ms.envs.tasks  # noqa: F401  (register our tasks, as users must before replaying)
-
+def test_maniskill_replay_tool_reproduces_success(dataset):
+    """ManiSkill's CLI, in a fresh process that never imports our tasks, replays RGB datasets too."""
     for task in our_task_ids():
-        replay_main(
-            replay_args(
-                [
-                    "--traj-path",
-                    str(dataset / f"{task}.h5"),
-                    "--use-env-states",
-                    "-o",
-                    "state",
-                    "-b",
-                    "physx_cpu",
-                ]
-            )
-        )
-        out = capsys.readouterr().out
+        out = maniskill_replay(dataset / f"{task}.h5", "--use-env-states", "-o", "state")
         assert "Replayed 2 episodes, 2/2=100.00% demos saved" in out, f"{task}: {out[-300:]}"
 
 
@@ -92,6 +76,7 @@ def test_same_seed_gives_identical_dataset(dataset, tmp_path):
 
 def test_window_loader_semantics(dataset):
     ds = WindowDataset(dataset / "PressButtonsInOrder-v1.h5", history=4, chunk=3, cameras=("base",))
+    assert ds.task_ids == ["PressButtonsInOrder-v1"]  # the env id's module: prefix is stripped
     first = ds[0]
     assert not first["hindsight", "base"].any()  # t = 0: no history yet
     with h5py.File(dataset / "PressButtonsInOrder-v1.h5") as f:

@@ -13,6 +13,9 @@ steps HiF-VLA trains on, so that the action chunk and the foresight never run pa
   instruction_id        int64 []               index into `dataset.instructions`
   task_id               int64 []               index into `dataset.task_ids`
 
+`dataset.motion_source` is the motion's provenance, the `codec` attribute of `obs/motion/<cam>`
+(mpeg4 | h264 | blockmatch); datasets that mix sources are an error unless `allow_motion_mismatch`.
+
 Episodes are read into memory once: datasets on this scale (tens to hundreds of episodes at
 64-128 px) fit easily, and training then never touches HDF5 from worker processes.
 """
@@ -29,6 +32,7 @@ from torch.utils.data import Dataset
 from hifvla_ms.data.state import STATE_KEYS as ENV_STATE_KEYS
 from hifvla_ms.data.state import dataset_path
 from hifvla_ms.data.validate import DatasetError, dataset_files, load_json, open_h5
+from hifvla_ms.envs.registry import task_id_of
 from hifvla_ms.motion import foresight_targets_all
 
 STATE_KEYS = tuple(dataset_path(k) for k in ENV_STATE_KEYS)  # the one contract: hifvla_ms.data.state
@@ -57,6 +61,7 @@ class WindowDataset(Dataset):
         cameras: tuple[str, ...] = ("base",),
         with_frames: bool = True,
         max_episodes: int | None = None,
+        allow_motion_mismatch: bool = False,
     ):
         if history < 1 or chunk < 1:
             raise ValueError(f"history and chunk must be >= 1, got {history}, {chunk}")
@@ -65,9 +70,17 @@ class WindowDataset(Dataset):
         self.task_ids: list[str] = []
         self.instructions: list[str] = []
         self.episodes: list[dict] = []
+        self._sources: dict[str, set[str]] = {}  # motion source -> files holding it
         for path in paths:
             for h5_path in dataset_files(Path(path)):
                 self._load_file(h5_path, max_episodes)
+        if len(self._sources) > 1 and not allow_motion_mismatch:
+            found = "; ".join(f"{s}: {sorted(f)}" for s, f in sorted(self._sources.items()))
+            raise DatasetError(
+                f"the datasets mix motion sources ({found}); a model learns one source's vectors: "
+                "train on datasets of one source, or pass --allow-motion-mismatch"
+            )
+        self.motion_source = next(iter(self._sources), "mpeg4")
         if not self.episodes:
             raise DatasetError(f"no episode in {paths} is longer than the action chunk ({chunk} steps)")
         starts = [np.full(e["steps"], i) for i, e in enumerate(self.episodes)]
@@ -76,7 +89,7 @@ class WindowDataset(Dataset):
 
     def _load_file(self, h5_path: Path, max_episodes: int | None) -> None:
         doc = load_json(h5_path)
-        task = doc["env_info"]["env_id"]
+        task = task_id_of(doc["env_info"]["env_id"])
         if task not in self.task_ids:
             self.task_ids.append(task)
         with open_h5(h5_path) as f:
@@ -101,6 +114,9 @@ class WindowDataset(Dataset):
                         f"{h5_path}:{g.name} lacks the state key(s) {missing_state} (the state is "
                         f"{' + '.join(STATE_KEYS)}); collect with --obs rgb, which records them"
                     )
+                for c in self.cameras:
+                    source = str(g[f"obs/motion/{c}"].attrs.get("codec", "mpeg4"))
+                    self._sources.setdefault(source, set()).add(str(h5_path))
                 instruction = ep.get("instruction") or str(g.attrs.get("instruction", task))
                 if instruction not in self.instructions:
                     self.instructions.append(instruction)

@@ -98,6 +98,11 @@ def _check_traj(name: str, g: h5py.Group, ep: dict, problems: list[str]) -> None
             problems.append(f"{name}: {key} has {ds.shape[0]} rows, expected T+1 = {t + 1}")
         if key.endswith("/rgb") and (ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[-1] != 3):
             problems.append(f"{name}: {key} must be uint8 [T+1, H, W, 3], got {ds.dtype} {ds.shape}")
+        if key.startswith("env_states/") and ds.ndim != 2:
+            problems.append(
+                f"{name}: {key} is {ds.shape}; ManiSkill's replay CLI needs every state leaf [T+1, D] "
+                "(a per-env scalar [T+1, 1]): collect again with this version"
+            )
         if key.startswith("obs/motion/"):
             cam = key.split("/")[-1]
             rgb_key = f"obs/sensor_data/{cam}/rgb"

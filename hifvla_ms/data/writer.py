@@ -36,6 +36,7 @@ import h5py
 import numpy as np
 
 from hifvla_ms.data.episode import EpisodeRecord
+from hifvla_ms.envs.registry import replayable_env_id
 
 FORMAT_NAME = "hifvla-ms"
 FORMAT_VERSION = 1
@@ -123,7 +124,8 @@ class DatasetWriter:
         self.out_dir = Path(out_dir)
         self.task_id = task_id
         self.name = name or task_id
-        self.env_info = env_info
+        # `module:TaskId`, so ManiSkill's replay CLI finds our task in a fresh process (see replayable_env_id)
+        self.env_info = {**env_info, "env_id": replayable_env_id(env_info["env_id"])}
         self.meta = meta or {}
         self.shard_dir = self.out_dir / SHARD_DIR / self.name
         self.shard_dir.mkdir(parents=True, exist_ok=True)

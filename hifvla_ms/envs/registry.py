@@ -55,6 +55,34 @@ def suggest_task_ids(task_id: str, ours: list[str], others: list[str]) -> list[s
     return []
 
 
+def replayable_env_id(task_id: str) -> str:
+    """The env id to write into a dataset's `env_info`, so tools that know nothing of us can `gym.make` it.
+
+    For our tasks this is `"<module>:<task id>"`, e.g. `hifvla_ms.envs.tasks.press_buttons:PressButtonsInOrder-v1`.
+    Why it works: `gymnasium.make` splits an id at `:` and imports the module before the registry
+    lookup (`gymnasium.envs.registration._find_spec`), and importing our task module runs its
+    `@register_env`, which registers the id with ManiSkill and gymnasium. Neither gymnasium 1.4 nor
+    ManiSkill 3.0.1 loads plugin entry points, so this is what makes ManiSkill's CLIs
+    (`python -m mani_skill.trajectory.replay_trajectory`) open our files in a fresh process.
+    ManiSkill's own tasks (registered when the CLI imports `mani_skill.envs`), ids already in this
+    form, and tasks whose module cannot be imported by name keep their id unchanged.
+    """
+    if ":" in task_id:
+        return task_id
+    spec = _register_all().get(task_id)
+    if spec is None or spec.cls.__module__.startswith("mani_skill."):
+        return task_id
+    module = spec.cls.__module__
+    if module == "__main__" or importlib.util.find_spec(module) is None:
+        return task_id
+    return f"{module}:{task_id}"
+
+
+def task_id_of(env_id: str) -> str:
+    """The registry id in a dataset's `env_info.env_id` (inverse of `replayable_env_id`)."""
+    return env_id.rpartition(":")[2]
+
+
 def check_task_id(task_id: str) -> None:
     """Raise `UnknownTaskError` listing our ids first (and the closest ones) if `task_id` is unknown."""
     known = known_task_ids()

@@ -64,6 +64,7 @@ class TaskRun:
     timings: TaskTimings
     video_frames: dict[int, list[np.ndarray]]  # seed_index -> annotated frames
     records: list[EpisodeRecord]
+    motion_source: str = "mpeg4"  # the policy's (`requirements.motion_source`), for recorded motion
 
 
 def _fail_reason_name(code: int) -> str:
@@ -265,7 +266,13 @@ def run_task(
         if callable(close):
             close()
     results.sort(key=lambda r: r.seed_index)
-    return TaskRun(results=results, timings=timings, video_frames=frames, records=records)
+    return TaskRun(
+        results=results,
+        timings=timings,
+        video_frames=frames,
+        records=records,
+        motion_source=req.motion_source,
+    )
 
 
 _FLAG_KEYS = ("success", "fail", "fail_reason", "num_subgoals_done", "subgoals")  # info keys read per step

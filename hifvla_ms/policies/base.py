@@ -34,6 +34,7 @@ class PolicyRequirements:
     history_length: int = 0
     chunk: int = 1
     privileged: bool = False  # scripted experts read privileged task state
+    motion_source: str = "mpeg4"  # how history="motion" is computed: mpeg4 | h264 | blockmatch
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -226,6 +226,7 @@ def requirements_of(config: HifConfig) -> PolicyRequirements:
         history=config.history_kind,
         history_length=config.history if config.history_kind != "none" else 0,
         chunk=config.chunk,
+        motion_source=config.motion_source,
     )
 
 

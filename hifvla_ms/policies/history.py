@@ -3,9 +3,10 @@
 The evaluator (and DAgger's collector) call `HistorySupplier.update(td)` once per env step, before
 the policy. It writes the same keys `hifvla_ms.data.loader.WindowDataset` yields for training:
 
-  hindsight/<cam>   float32 [N, h, 2, G, G]  (history="motion"): the named motion source
+  hindsight/<cam>   float32 [N, h, 2, G, G]  (history="motion"): the policy's motion source
                     (`hifvla_ms.motion.sources`: mpeg4 / h264 stream one codec per env, blockmatch
-                    runs on the frames' device), into a `MotionHistory` window; cost flat in h
+                    runs on the frames' device; `requirements.motion_source`, as trained), into a
+                    `MotionHistory` window; cost flat in h
   frames/<cam>      uint8 [N, h, H, W, 3]    (history="frames"): the h frames before the current one
 
 Episode starts are read from `info/elapsed_steps == 0`, so streams restart exactly when envs reset.
@@ -25,11 +26,12 @@ from hifvla_ms.policies.base import PolicyRequirements, episode_starts
 class HistorySupplier:
     """Per-env motion or frame history for N envs, updated one step at a time."""
 
-    def __init__(self, requirements: PolicyRequirements, num_envs: int, motion: str = "mpeg4"):
+    def __init__(self, requirements: PolicyRequirements, num_envs: int, motion: str | None = None):
+        """`motion` overrides `requirements.motion_source` (the source the policy was trained on)."""
         self.req = requirements
         self.num_envs = num_envs
         self.h = requirements.history_length
-        self.motion = motion  # a registered motion source name
+        self.motion = motion or requirements.motion_source  # a registered motion source name
         self.motion_s = 0.0  # time spent in motion extraction since construction
         self.motion_calls = 0
         self._streams: dict[str, MotionSource] = {}

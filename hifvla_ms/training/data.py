@@ -45,6 +45,7 @@ def model_config_for(dataset, stats: NormStats, model: str = "hif", **overrides)
         action_dim=int(sample["actions"].shape[-1]),
         state_dim=int(sample["state"].shape[-1]),
         vocab_size=len(stats.vocab),
+        motion_source=dataset.motion_source,
         **overrides,
     )
 
@@ -71,4 +72,25 @@ class OfflineBatches:
         return batch
 
 
-__all__ = ["MIN_STD", "OfflineBatches", "compute_stats", "model_config_for"]
+def check_motion_source(checkpoint_source: str, data_source: str, allow: bool = False) -> None:
+    """Stop when a checkpoint trained on `checkpoint_source` motion meets data of another source."""
+    if checkpoint_source != data_source and not allow:
+        raise MotionSourceMismatch(
+            f"the checkpoint was trained on {checkpoint_source} motion but the data holds "
+            f"{data_source} motion (sources differ in search precision and vector choice). Use data "
+            f"collected with --motion {checkpoint_source}, or pass --allow-motion-mismatch"
+        )
+
+
+class MotionSourceMismatch(ValueError):
+    """A checkpoint and a dataset whose motion vectors come from different sources."""
+
+
+__all__ = [
+    "MIN_STD",
+    "MotionSourceMismatch",
+    "OfflineBatches",
+    "check_motion_source",
+    "compute_stats",
+    "model_config_for",
+]

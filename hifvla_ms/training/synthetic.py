@@ -36,6 +36,7 @@ class SyntheticWindows:
         self.cameras, self.history, self.chunk = tuple(cameras), history, chunk
         self.instructions = list(INSTRUCTIONS)
         self.task_ids = ["PressButtonsInOrder-v1"]
+        self.motion_source = "mpeg4"  # as WindowDataset: the provenance of the motion grids
         state = torch.randn(num_windows, state_dim, generator=g)
         actions = torch.tanh(state[:, :action_dim, None] + 0.1 * torch.arange(chunk)).transpose(1, 2)
         self._items = []

@@ -264,6 +264,8 @@ class ViewerApp(ServedViewer):
             f"Outcome: {outcome}",
             "Events: " + (", ".join(f"{e.label} @ {e.step}" for e in data.events) or "none"),
         ]
+        if data.motion_source:  # evaluation rollouts carry the checkpoint's source
+            lines.append(f"Motion: {data.motion_source}")
         if len(self.shown) > 1:
             lines.append(
                 f"Showing {len(self.shown)} episodes; the one labelled first (#{self.focus.index}) is in focus."

@@ -26,7 +26,7 @@ import h5py
 import numpy as np
 
 from hifvla_ms.data.validate import DatasetError, dataset_files, load_json, open_h5
-from hifvla_ms.envs.registry import UnknownTaskError, check_task_id
+from hifvla_ms.envs.registry import UnknownTaskError, check_task_id, task_id_of
 
 FORESIGHT_KEY = "obs/predicted_foresight"
 
@@ -85,6 +85,7 @@ class EpisodeData:
     subgoal_steps: np.ndarray  # int [K], -1 where never reached
     fail: np.ndarray  # bool [T]
     events: list[Event] = field(default_factory=list)
+    motion_source: str = ""  # the `codec` attribute of obs/motion (mpeg4 | h264 | blockmatch)
 
     @property
     def num_frames(self) -> int:
@@ -130,7 +131,7 @@ def list_episodes(path: Path | str) -> list[EpisodeRef]:
         if "env_id" not in env_info:
             raise ViewerInputError(f"{h5_path.with_suffix('.json')}: env_info has no env_id")
         try:  # before any scene is built: gym.make would fail later with a bare registry error
-            check_task_id(env_info["env_id"])
+            check_task_id(task_id_of(env_info["env_id"]))
         except UnknownTaskError as exc:
             raise ViewerInputError(f"{h5_path}: {exc}") from exc
         for ep in doc["episodes"]:
@@ -149,7 +150,7 @@ def list_episodes(path: Path | str) -> list[EpisodeRef]:
                     index=len(refs),
                     h5_path=h5_path,
                     episode_id=int(ep["episode_id"]),
-                    env_id=env_info["env_id"],
+                    env_id=task_id_of(env_info["env_id"]),
                     env_kwargs=dict(env_info.get("env_kwargs", {})),
                     seed=int(ep.get("episode_seed", -1)),
                     instruction=str(ep.get("instruction", "")),
@@ -172,8 +173,10 @@ def load_episode(ref: EpisodeRef, subgoal_names: tuple[str, ...] = ()) -> Episod
             for cam, sub in g["obs/sensor_data"].items():
                 if "rgb" in sub:
                     rgb[cam] = sub["rgb"][()]
+        source = ""
         if "obs/motion" in g:
             motion = {cam: ds[()] for cam, ds in g["obs/motion"].items()}
+            source = ",".join(sorted({str(ds.attrs.get("codec", "")) for ds in g["obs/motion"].values()}))
         if FORESIGHT_KEY in g:
             foresight = {cam: ds[()] for cam, ds in g[FORESIGHT_KEY].items()}
         data = EpisodeData(
@@ -184,6 +187,7 @@ def load_episode(ref: EpisodeRef, subgoal_names: tuple[str, ...] = ()) -> Episod
             foresight=foresight,
             subgoal_steps=g["subgoal_steps"][()] if "subgoal_steps" in g else np.zeros(0, dtype=np.int64),
             fail=g["fail"][()] if "fail" in g else np.zeros(ref.length, dtype=bool),
+            motion_source=source,
         )
     data.events = episode_events(data, subgoal_names)
     return data

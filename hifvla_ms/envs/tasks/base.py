@@ -292,7 +292,11 @@ class SubgoalTask(BaseEnv):
 
     def get_state_dict(self) -> dict:
         state = super().get_state_dict()
-        state["task"] = {key: getattr(self, key).clone() for key in self._task_state_keys()}
+        # Every leaf [N, D], per-env scalars [N, 1]: ManiSkill's replay CLI indexes each recorded
+        # state leaf as `x[-1, :]` when it converts obs or control modes. `set_state_dict` reshapes back.
+        state["task"] = {
+            key: getattr(self, key).clone().reshape(self.num_envs, -1) for key in self._task_state_keys()
+        }
         return state
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor | None = None) -> None:

@@ -133,6 +133,10 @@ class HifConfig(PolicyConfig):
     action_dim: int = 7
     state_dim: int = STATE_DIM  # agent qpos + qvel + tcp pose (hifvla_ms.data.state)
     motion_grid: int = 8  # G: image_size / 16 px blocks
+    # Where the motion the model was trained on came from (the datasets' `obs/motion/<cam>` `codec`
+    # attribute: mpeg4 | h264 | blockmatch); evaluation and serving compute live motion the same way.
+    # Checkpoints written before this field load as mpeg4, the only source evaluation used then.
+    motion_source: str = "mpeg4"
     vocab_size: int = 2  # set from the training instructions (pad + unk + words)
     max_words: int = 24  # instruction tokens kept
     # Widths and depths
