@@ -128,11 +128,39 @@ print(f"{obs} N={n}: {50 * n / (time.perf_counter() - t0):.0f} env-steps/s")
 PY
 done
 
+# 8. GPU block matching against the CPU codec on the same rendered (GPU) frames; and GPU against CPU
+#    block matching on them (the same torch code: they must agree to rounding).
+check blockmatch_vs_codec 120 python3 - <<'PY'
+import numpy as np, torch
+from torchrl.envs.utils import step_mdp
+from hifvla_ms.envs import make_env
+from hifvla_ms.motion import BlockMatchMotion, extract_video
+from hifvla_ms.motion.metrics import motion_agreement
+from hifvla_ms.policies import ExpertPolicy
+task = "PressButtonsInOrder-v1"
+env = make_env(task, num_envs=4, backend="gpu", obs="rgb", cameras=("base",), image_size=256, seed=0)
+policy = ExpertPolicy(task, 4, device=env.device)
+td = env.reset(); frames = [td["rgb", "base"][0]]
+for _ in range(40):
+    out = env.step(policy(td)); frames.append(out["next", "rgb", "base"][0]); td = step_mdp(out)
+gpu_frames = torch.stack(frames).permute(0, 3, 1, 2)  # [T+1, 3, H, W] on the GPU
+bm = BlockMatchMotion(radius=16, normalize=False)
+on_gpu = bm(gpu_frames[:-1], gpu_frames[1:]).cpu().numpy()
+cpu_frames = gpu_frames.cpu()
+on_cpu = bm(cpu_frames[:-1], cpu_frames[1:]).numpy()
+codec = extract_video(cpu_frames.permute(0, 2, 3, 1).numpy(), codec="mpeg4", normalize=False)[1:]
+same = motion_agreement(on_cpu, on_gpu)
+vs_codec = motion_agreement(codec, on_gpu)
+assert same["epe_all_px"] < 0.05, f"GPU and CPU block matching differ: {same}"
+# CPU figure on rendered rollouts (README, motion_agreement.py): cosine 0.74-0.81 on moving blocks.
+assert vs_codec["moving_fraction"] > 0 and vs_codec["cos_moving"] > 0.6, f"GPU block matching vs codec: {vs_codec}"
+print(f"GPU blockmatch vs CPU codec: EPE moving {vs_codec['epe_moving_px']:.2f} px, cosine {vs_codec['cos_moving']:.2f}; vs CPU blockmatch EPE {same['epe_all_px']:.3f} px")
+PY
+
 {
   echo "# Device check"; echo; echo "GPU: $(head -1 "$OUT/gpu.txt")"; echo
   echo "| result | check |"; echo "|---|---|"
   sed -E 's/^(PASS|FAIL) (.*)$/| \1 | \2 |/' "$RESULTS"
-  echo; echo "Not yet in this script: GPU block matching against the CPU codec on the same rendered frames."
 } > "$OUT/summary.md"
 cat "$OUT/summary.md"
 exit $FAILED
