@@ -1,9 +1,10 @@
 """`python -m hifvla_ms.eval`: vectorized evaluation with confidence intervals and chain progress.
 
-    python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT
+    python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
         [--video K] [--record] [--shard i/k] [--resume | --overwrite]
+        [--obs-map libero|droid|PATH] [--replan-steps K]      # openpi:// servers
         [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
     python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
     python -m hifvla_ms.eval compare DIR_A DIR_B [--metric success|subgoals>=K]
@@ -62,6 +63,8 @@ class EvalConfig:
     history_sweep: list[int] = field(default_factory=list)
     history_kinds: list[str] = field(default_factory=lambda: ["motion", "frames"])
     sweep_episodes: int = 2
+    obs_map: str = "libero"  # openpi:// only: eval/openpi_<name>.toml or a path
+    replan_steps: int | None = None  # openpi:// only: actions run per reply (None: all H)
     command: str = ""
     ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
     ray_shards: int = 2
@@ -90,24 +93,31 @@ def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
     return rows
 
 
-def policy_factory(spec: str, task_id: str, seed: int, device: str = "auto"):
-    """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | a checkpoint path);
-    a checkpoint's model runs on `device` (auto | cpu | cuda; auto = CUDA where present)."""
-    from hifvla_ms.evaluation.remote import RemotePolicy
+def policy_factory(
+    spec: str,
+    task_id: str,
+    seed: int,
+    device: str = "auto",
+    obs_map: str = "libero",
+    replan_steps: int | None = None,
+):
+    """A function n -> BatchedPolicy for `spec` (expert | random | ws://... | openpi://... | a checkpoint);
+    a checkpoint's model runs on `device` (auto | cpu | cuda; auto = CUDA where present), an
+    openpi:// server gets observations through `obs_map` and runs `replan_steps` actions per reply."""
     from hifvla_ms.policies.checkpoint import resolve_device
-    from hifvla_ms.policies.registry import load_policy, register_policy_scheme
+    from hifvla_ms.policies.registry import load_policy
 
-    for scheme in ("ws", "wss"):
-        register_policy_scheme(
-            scheme, lambda url, num_envs, task_id=None, **kw: RemotePolicy(url, num_envs, task_id)
-        )
     if "://" not in spec and spec not in ("expert", "random") and not Path(spec).exists():
         raise FileNotFoundError(
-            f"--policy {spec!r}: not 'expert', 'random', a ws:// URL or an existing checkpoint path"
+            f"--policy {spec!r}: not 'expert', 'random', a ws:// or openpi:// URL or an existing checkpoint path"
         )
     kwargs = {"seed": seed} if spec in ("expert", "random") else {}
     if "://" not in spec and spec not in ("expert", "random"):
         kwargs["device"] = resolve_device(device)
+    if spec.startswith("openpi://"):
+        from hifvla_ms.evaluation.client import load_obs_map
+
+        kwargs = dict(obs_map=load_obs_map(obs_map), replan_steps=replan_steps)
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
@@ -117,11 +127,7 @@ def policy_for_task(spec: str, seed: int, device: str, task_id: str):
 
 
 def policy_id(spec: str) -> str:
-    return (
-        spec
-        if spec in ("expert", "random") or spec.startswith("ws")
-        else f"checkpoint:{Path(spec).resolve()}"
-    )
+    return spec if spec in ("expert", "random") or "://" in spec else f"checkpoint:{Path(spec).resolve()}"
 
 
 def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
@@ -212,7 +218,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             run = run_task(
                 task_id,
                 mine,
-                policy_factory(cfg.policy, task_id, cfg.seed, cfg.device),
+                policy_factory(cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps),
                 cfg.num_envs,
                 backend=cfg.backend,
                 image_size=cfg.image_size,
@@ -319,7 +325,11 @@ def parse_args(argv: list[str]) -> EvalConfig:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--policy", default=None, help="expert | random | checkpoint path | ws://host:port")
+    parser.add_argument(
+        "--policy",
+        default=None,
+        help="expert | random | checkpoint path | ws://host:port | openpi://host:port",
+    )
     parser.add_argument("--task", help="comma-separated task ids (Task-v1 or Task-v1:variant)")
     parser.add_argument("--suite", help="tasks/<suite>.toml or a name (default: hifvla_suite)")
     parser.add_argument(
@@ -353,6 +363,8 @@ def parse_args(argv: list[str]) -> EvalConfig:
     parser.add_argument(
         "--sweep-episodes", type=int, help="episodes of the first task per sweep row (default 2)"
     )
+    parser.add_argument("--obs-map", help="openpi://: eval/openpi_<NAME>.toml or a path (default libero)")
+    parser.add_argument("--replan-steps", type=int, help="openpi://: actions run per reply (default all)")
     args = parser.parse_args(argv)
     flags = dict(
         policy=args.policy,
@@ -374,12 +386,14 @@ def parse_args(argv: list[str]) -> EvalConfig:
         ray=args.ray,
         ray_shards=args.ray_shards,
         ray_retries=args.ray_retries,
+        obs_map=args.obs_map,
+        replan_steps=args.replan_steps,
     )
     values = merge_spec_and_flags(
         parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags
     )
     if not values.get("policy"):
-        parser.error("give --policy expert|random|CKPT|ws://HOST:PORT")
+        parser.error("give --policy expert|random|CKPT|ws://HOST:PORT|openpi://HOST:PORT")
     values.update(resume=args.resume, overwrite=args.overwrite)
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite contradict each other: give one")
@@ -399,13 +413,16 @@ def parse_args(argv: list[str]) -> EvalConfig:
             require_ray()
         except RayUnavailableError as exc:
             parser.error(str(exc))
+    if cfg.replan_steps is not None and cfg.replan_steps < 1:
+        parser.error(f"--replan-steps must be >= 1, got {cfg.replan_steps}")
     if cfg.history_sweep and (cfg.policy in ("expert", "random") or "://" in cfg.policy):
         parser.error(
             "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
         )
     try:
         resolve_tasks(cfg)
-        policy_factory(cfg.policy, "", cfg.seed, cfg.device)  # validates the spec; builds nothing yet
+        # validates the spec; builds nothing yet
+        policy_factory(cfg.policy, "", cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps)
     except (ValueError, FileNotFoundError) as exc:
         parser.error(str(exc))
     return cfg

@@ -12,9 +12,9 @@ import torch
 
 from hifvla_ms.envs import our_task_ids
 from hifvla_ms.eval import EvalConfig, evaluate, main, parse_args, policy_factory
-from hifvla_ms.evaluation.remote import PolicyServer
 from hifvla_ms.evaluation.results import compare_results, merge_results
 from hifvla_ms.evaluation.runner import run_task
+from hifvla_ms.evaluation.server import PolicyServer
 from hifvla_ms.policies import ExpertPolicy
 
 BUTTONS = "PressButtonsInOrder-v1"

@@ -85,6 +85,14 @@ def write_report(results: dict, out_dir: Path) -> Path:
     for task, t in results["tasks"].items():
         for reason, count in t["failures"].items():
             lines.append(f"| {task} | {reason} | {count} |")
+    errors: dict[str, int] = {}  # what a policy (or its server) said, so a report shows why
+    for t in results["tasks"].values():
+        for ep in t.get("per_episode", []):
+            if ep["reason"] == "policy_error":
+                errors[ep["detail"]] = errors.get(ep["detail"], 0) + 1
+    if errors:
+        lines += ["", "Policy errors (episodes: detail):", ""]
+        lines += [f"- {count}: `{' '.join(d.split())[-400:]}`" for d, count in errors.items()]
     lat, thr = results["latency"], results["throughput"]
     lines += [
         "",

@@ -186,8 +186,10 @@ def run_task(
                         timings.policy_call_s.append(time.perf_counter() - t0)
             action = td.get("action")
             bad = _bad_actions(action, n, env.action_spec.shape[-1])
+            env_errors = getattr(policy, "env_errors", {})  # per-env reasons (e.g. a remote server's text)
             for i in np.flatnonzero((bad & active).numpy()):
-                finish(int(i), "policy_error", _describe_bad(action, int(i), env.action_spec.shape[-1]))
+                reason = env_errors.get(int(i)) or _describe_bad(action, int(i), env.action_spec.shape[-1])
+                finish(int(i), "policy_error", reason)
             if bad.any():  # the simulator never sees a bad action
                 device = action.device if isinstance(action, torch.Tensor) else env.device
                 clean = torch.zeros(n, env.action_spec.shape[-1], device=device)

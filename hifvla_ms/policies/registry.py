@@ -4,6 +4,7 @@
 "random"                 uniform random actions (kwargs: seed)
 <path>                   a checkpoint folder, a training run folder (uses RUN/ckpt) or a file in one
 ws:// or wss://          a remote policy server (`python -m hifvla_ms.serve`), as `RemotePolicy`
+openpi://HOST:PORT       any openpi-protocol policy server, as `OpenpiPolicy` (kwargs: obs_map, replan_steps)
 <scheme>://...           any other scheme registered with `register_policy_scheme`
 """
 
@@ -18,12 +19,18 @@ PolicyFactory = Callable[..., BatchedPolicy]
 
 
 def _remote(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
-    from hifvla_ms.evaluation.remote import RemotePolicy
+    from hifvla_ms.evaluation.client import RemotePolicy
 
     return RemotePolicy(spec, num_envs=num_envs, task_id=task_id, **kw)
 
 
-_SCHEMES: dict[str, PolicyFactory] = {"ws": _remote, "wss": _remote}
+def _openpi(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
+    from hifvla_ms.evaluation.client import OpenpiPolicy
+
+    return OpenpiPolicy(spec, num_envs=num_envs, task_id=task_id, **kw)
+
+
+_SCHEMES: dict[str, PolicyFactory] = {"ws": _remote, "wss": _remote, "openpi": _openpi}
 
 
 def register_policy_scheme(scheme: str, factory: PolicyFactory) -> None:
@@ -62,4 +69,20 @@ def load_policy(spec: str, num_envs: int, task_id: str | None = None, **kw) -> B
     )
 
 
-__all__ = ["load_policy", "register_policy_scheme"]
+def policy_builder(spec: str, task_id: str | None = None, **kw) -> Callable[[int], BatchedPolicy]:
+    """A function n -> `load_policy(spec, n, task_id, **kw)` that loads a checkpoint's weights once.
+
+    Servers build one policy per session; with this, a new session shares the loaded model (the
+    network is only read at inference) instead of reading the checkpoint from disk again.
+    """
+    spec = str(spec)
+    if "://" in spec or spec in ("expert", "random") or not Path(spec).exists():
+        return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kw)
+    from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint, resolve_checkpoint_dir
+
+    path = resolve_checkpoint_dir(spec)
+    model = load_checkpoint(path, **kw)
+    return lambda n: CheckpointPolicy(model, n, policy_id=f"ckpt:{path}")
+
+
+__all__ = ["load_policy", "policy_builder", "register_policy_scheme"]
