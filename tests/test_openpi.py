@@ -212,8 +212,9 @@ def test_evaluator_reports_openpi_server_errors_per_env(tmp_path):
     assert all(e["reason"] == "policy_error" for e in results["tasks"][BUTTONS]["per_episode"])
     assert "returned actions of shape [5, 8], expected [H, 7]" in details[1]
     assert "non-finite" in details[1] or "non-finite" in details[2]
-    text = [d for d in details if "reported" in d]
-    assert text and "toy failure: the model ran out of memory" in text[0]  # the server's text frame
+    failed = [e for e in results["tasks"][BUTTONS]["per_episode"] if "reported" in e["detail"]]
+    assert failed and "toy failure: the model ran out of memory" in failed[0]["detail"]  # its text frame
+    assert failed[0]["length"] == 5  # without --replan-steps all H = 5 actions ran before asking again
     assert "toy failure" in (tmp_path / "faulty" / "report.md").read_text()
 
 
@@ -232,6 +233,16 @@ def test_obs_map_and_flag_errors(tmp_path, capsys):
         with pytest.raises(SystemExit) as exc:
             parse_args(["--policy", "openpi://127.0.0.1:1", "--task", BUTTONS, *argv])
         assert exc.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_serve_cli_rejects_bad_limits(capsys):
+    from hifvla_ms.serve import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--policy", "random", "--max-connections", "0"])
+    assert exc.value.code == 2 and "--max-connections" in capsys.readouterr().err
+    assert main(["--policy", "/no/such/ckpt"]) == 2
+    assert "unknown policy '/no/such/ckpt'" in capsys.readouterr().err
 
 
 def test_healthz_without_a_key():
