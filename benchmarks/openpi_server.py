@@ -41,7 +41,7 @@ def make_checkpoint(folder: Path, image_size: int, history: int) -> Path:
     torch.manual_seed(0)
     vocab = build_vocab(list(INSTRUCTIONS))
     cfg = HifConfig(
-        model="hif", history=history, chunk=8, image_size=image_size, motion_grid=image_size // 16,
+        history=history, chunk=8, image_size=image_size, motion_grid=image_size // 16,
         vocab_size=len(vocab),
     )  # fmt: skip
     return save_checkpoint(folder / "ckpt", HifPolicyModel(cfg, NormStats(vocab=vocab)))

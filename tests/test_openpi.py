@@ -117,10 +117,10 @@ def test_openpi_client_errors_and_api_key(tmp_path):
 
 def _tiny_ckpt(tmp_path):
     from hifvla_ms.policies.checkpoint import save_checkpoint
-    from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats
+    from hifvla_ms.policies.models import HifPolicyModel, MarkovConfig, NormStats
     from hifvla_ms.training.synthetic import TINY_MODEL
 
-    cfg = HifConfig(model="markov", image_size=32, motion_grid=2, history=0, chunk=2, **TINY_MODEL)
+    cfg = MarkovConfig(image_size=32, motion_grid=2, chunk=2, **TINY_MODEL)
     return save_checkpoint(tmp_path / "ckpt", HifPolicyModel(cfg, NormStats(vocab=["<pad>", "<unk>"])))
 
 
