@@ -125,7 +125,8 @@ class DatasetWriter:
         self.task_id = task_id
         self.name = name or task_id
         # `module:TaskId`, so ManiSkill's replay CLI finds our task in a fresh process (see replayable_env_id)
-        self.env_info = {**env_info, "env_id": replayable_env_id(env_info["env_id"])}
+        # (`repair` builds a writer with no env_info only to finish an interrupted consolidation.)
+        self.env_info = {**env_info, "env_id": replayable_env_id(env_info.get("env_id", task_id))}
         self.meta = meta or {}
         self.shard_dir = self.out_dir / SHARD_DIR / self.name
         self.shard_dir.mkdir(parents=True, exist_ok=True)
