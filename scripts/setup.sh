@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-command, idempotent setup: system packages for CPU rendering, .venv, package + test and ray extras,
+# One-command, idempotent setup: system packages for CPU rendering, .venv, package + test, ray and lerobot extras,
 # and a proof that SAPIEN finds a render device. A second run only re-checks (seconds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -59,8 +59,8 @@ if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
 else
     "$VENV/bin/python" -m pip install -q --upgrade pip
     bash scripts/install_torch.sh "$VENV"  # the CPU build where there is no GPU; says which
-    say "installing hifvla-ms[test,ray] (editable; Ray for the --ray tests)"
-    "$VENV/bin/pip" install -q -e ".[test,ray]"
+    say "installing hifvla-ms[test,ray,lerobot] (editable; Ray and pyarrow/pandas for the --ray and LeRobot-export tests)"
+    "$VENV/bin/pip" install -q -e ".[test,ray,lerobot]"
     echo "$want" > "$STAMP"
 fi
 
