@@ -62,7 +62,8 @@ def test_bad_input_exits_2_with_a_message(tmp_path, capsys, dataset):
         target = renamed / src.name
         target.write_bytes(src.read_bytes())
         if src.suffix == ".json":
-            target.write_text(src.read_text().replace(f'"{TASK}"', '"PressButtonInOrder-v1"'))
+            # the env id ends in the task id, plain or module-qualified (`module:TaskId`)
+            target.write_text(src.read_text().replace(f'{TASK}"', 'PressButtonInOrder-v1"'))
     cases = {
         str(renamed): "unknown task id 'PressButtonInOrder-v1'. Did you mean 'PressButtonsInOrder-v1'",
         str(tmp_path / "missing.h5"): "does not exist",
