@@ -1,11 +1,16 @@
 """Env throughput on the CPU: our batched-env layer against gymnasium's AsyncVectorEnv.
 
-Prints env-steps/s for obs=state and obs=rgb at N=1 and N=2 with our `make_env(backend="cpu")`,
-the N=2/N=1 speed-up, and the peer a ManiSkill user would pick instead on the CPU: gymnasium
-`AsyncVectorEnv` (context "spawn") over ManiSkill's `CPUGymWrapper`, at N=2, measured in the same
-run. Medians over `--repeats` timed windows after a warm-up.
+Prints env-steps/s for obs=state and obs=rgb with our `make_env(backend="cpu")` at N=1 and at each
+`--num-envs`, the speed-up over N=1, and the peer a ManiSkill user would pick instead on the CPU:
+gymnasium `AsyncVectorEnv` (context "spawn", shared memory) over ManiSkill's `CPUGymWrapper`, at
+the same N, measured in the same run. Both sides get the same pre-drawn random actions (no action
+sampling inside the timed loop) and the same control mode, obs mode and image size. Ours reads out
+what a non-expert policy gets (`privileged=False`); `--privileged` reads the experts' privileged
+state too. Medians over `--repeats` timed windows after a warm-up.
 
-    .venv/bin/python benchmarks/env_throughput.py [--task PushCube-v1] [--image-size 128]
+    .venv/bin/python benchmarks/env_throughput.py [--task PushCube-v1] [--image-size 128] [--num-envs 2 4]
+
+On a 2-core machine N=4 cannot beat N=2: four simulators share two cores.
 """
 
 from __future__ import annotations
@@ -18,25 +23,31 @@ import numpy as np
 import torch
 
 
-def time_ours(task: str, n: int, obs: str, steps: int, repeats: int, image_size: int) -> float:
+def _actions(n: int, dim: int, count: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, size=(count, n, dim)).astype(np.float32)
+
+
+def time_ours(args, n: int, obs: str, steps: int) -> float:
     from hifvla_ms.envs import make_env
 
     env = make_env(
-        task,
+        args.task,
         num_envs=n,
         backend="cpu",
         obs=obs,
-        image_size=image_size,
+        image_size=args.image_size,
         seed=0,
         control_mode="pd_joint_delta_pos",
+        privileged=args.privileged,
     )
     try:
         td = env.reset()
+        actions = torch.from_numpy(_actions(n, env.action_spec.shape[-1], steps))
         rates = []
-        for r in range(repeats + 1):
+        for r in range(args.repeats + 1):
             t0 = time.perf_counter()
-            for _ in range(steps):
-                td = env.rand_step(td)["next"]
+            for a in actions:
+                td = env.step(td.set("action", a))["next"]
             if r > 0:  # first window is warm-up
                 rates.append(steps * n / (time.perf_counter() - t0))
         return statistics.median(rates)
@@ -46,10 +57,12 @@ def time_ours(task: str, n: int, obs: str, steps: int, repeats: int, image_size:
 
 def _make_peer_env(task: str, obs: str, image_size: int):
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401
     from mani_skill.utils.wrappers import CPUGymWrapper
 
     def thunk():
+        from hifvla_ms.envs.registry import check_task_id
+
+        check_task_id(task)  # registers ManiSkill's tasks and ours in the worker
         env = gym.make(
             task,
             obs_mode=obs,
@@ -63,17 +76,22 @@ def _make_peer_env(task: str, obs: str, image_size: int):
     return thunk
 
 
-def time_peer(task: str, n: int, obs: str, steps: int, repeats: int, image_size: int) -> float:
+def time_peer(args, n: int, obs: str, steps: int) -> float:
     from gymnasium.vector import AsyncVectorEnv
 
-    venv = AsyncVectorEnv([_make_peer_env(task, obs, image_size) for _ in range(n)], context="spawn")
+    venv = AsyncVectorEnv(
+        [_make_peer_env(args.task, obs, args.image_size) for _ in range(n)],
+        context="spawn",
+        shared_memory=True,
+    )
     try:
         venv.reset(seed=0)
+        actions = _actions(n, venv.single_action_space.shape[0], steps)
         rates = []
-        for r in range(repeats + 1):
+        for r in range(args.repeats + 1):
             t0 = time.perf_counter()
-            for _ in range(steps):
-                venv.step(venv.action_space.sample())
+            for a in actions:
+                venv.step(a)
             if r > 0:
                 rates.append(steps * n / (time.perf_counter() - t0))
         return statistics.median(rates)
@@ -87,22 +105,33 @@ def main() -> None:
     )
     parser.add_argument("--task", default="PushCube-v1")
     parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[2], help="N values (>= 2) to compare")
+    parser.add_argument("--obs", nargs="+", default=["state", "rgb"], choices=["state", "rgb"])
     parser.add_argument("--state-steps", type=int, default=200)
     parser.add_argument("--rgb-steps", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--privileged", action="store_true", help="ours also reads privileged state")
     args = parser.parse_args()
+    if min(args.num_envs) < 2:
+        parser.error("--num-envs values must be >= 2 (N=1 is always measured as the baseline)")
     torch.set_num_threads(1)
-    np.random.seed(0)
     rows = []
-    for obs, steps in (("state", args.state_steps), ("rgb", args.rgb_steps)):
-        one = time_ours(args.task, 1, obs, steps, args.repeats, args.image_size)
-        two = time_ours(args.task, 2, obs, steps, args.repeats, args.image_size)
-        peer = time_peer(args.task, 2, obs, steps, args.repeats, args.image_size)
-        rows.append((obs, one, two, peer))
-    print(f"\n{args.task}, CPU, {args.image_size} px, medians of {args.repeats} windows (env-steps/s)")
-    print(f"{'obs':<6} {'ours N=1':>9} {'ours N=2':>9} {'N=2/N=1':>8} {'AsyncVec N=2':>13} {'ours/peer':>10}")
-    for obs, one, two, peer in rows:
-        print(f"{obs:<6} {one:>9.1f} {two:>9.1f} {two / one:>7.2f}x {peer:>13.1f} {two / peer:>9.2f}x")
+    for obs in args.obs:
+        steps = args.state_steps if obs == "state" else args.rgb_steps
+        one = time_ours(args, 1, obs, steps)
+        for n in args.num_envs:
+            rows.append((obs, n, one, time_ours(args, n, obs, steps), time_peer(args, n, obs, steps)))
+    print(
+        f"\n{args.task}, CPU, {args.image_size} px, privileged={args.privileged}, "
+        f"medians of {args.repeats} windows (env-steps/s)"
+    )
+    print(
+        f"{'obs':<6} {'N':>2} {'ours N=1':>9} {'ours N':>9} {'N/N=1':>7} {'AsyncVec N':>11} {'ours/peer':>10}"
+    )
+    for obs, n, one, ours, peer in rows:
+        print(
+            f"{obs:<6} {n:>2} {one:>9.1f} {ours:>9.1f} {ours / one:>6.2f}x {peer:>11.1f} {ours / peer:>9.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -137,3 +137,29 @@ def test_only_the_requested_cameras_are_built_and_rendered():
         sim.close()
     with pytest.raises(ValueError, match=r"its cameras are \['base', 'hand'\]"):
         ManiSkillSim(SimConfig("PressButtonsInOrder-v1", obs="rgb", cameras=("wrist",), image_size=32))
+
+
+def test_a_steps_tensors_do_not_change_when_the_next_step_runs(rgb_env):
+    # The CPU workers write into shared memory; every returned step must be its own copy.
+    td = rgb_env.reset()
+    first = rgb_env.rand_step(td)["next"]
+    kept = first.exclude("instruction").clone()
+    second = rgb_env.rand_step(first.clone())["next"]
+    assert (first.exclude("instruction") == kept).all()
+    assert not torch.equal(first["rgb", "base"], second["rgb", "base"]), "the robot moved: frames must differ"
+    assert (second["info", "elapsed_steps"] == first["info", "elapsed_steps"] + 1).all()
+
+
+def test_read_out_follows_what_the_policy_needs():
+    task = "PressButtonsInOrder-v1"  # one of ours: it has privileged state
+    lean = make_env(task, num_envs=2, backend="cpu", obs="state", privileged=False, info_keys=["success"])
+    try:
+        td = lean.rand_step(lean.reset())["next"]
+        roots = set(td.keys())
+        assert "privileged" not in roots and set(td["info"].keys()) == {"success"}
+        assert "privileged" not in lean.observation_spec
+        assert td["observation"].dtype == torch.float32 and td["episode_seed"].tolist() == [0, 1]
+    finally:
+        lean.close()
+    with pytest.raises(RuntimeError, match=r"info_keys \['sucess'\] are not in"):
+        make_env(task, num_envs=1, backend="cpu", obs="state", info_keys=["sucess"])

@@ -79,11 +79,12 @@ class ManiSkillEnv(EnvBase):
         return tuple(self.sim.cameras)
 
     # -- EnvBase hooks ----------------------------------------------------------------------------
-    def _make_specs(self, probe: Readout) -> None:
+    def _make_specs(self, probe: Readout | TensorDictBase) -> None:
         dev = self.device
         n = self.num_envs
         obs = Composite(shape=(n,), device=dev)
-        for key, value in probe.items():
+        leaves = probe.items(True, True) if isinstance(probe, TensorDictBase) else probe.items()
+        for key, value in leaves:
             obs[key] = _leaf_spec(value, dev)
         obs["instruction"] = NonTensor(shape=(n,), example_data=self._instructions[0], device=dev)
         self.observation_spec = obs
@@ -161,10 +162,13 @@ class ManiSkillEnv(EnvBase):
         self._first_seed = 0 if seed is None else int(seed)
         self._first_reset = True
 
-    def _to_tensordict(self, readout: Readout) -> TensorDict:
-        td = TensorDict({}, batch_size=[self.num_envs], device=self.device)
-        for key, value in readout.items():
-            td.set(key if len(key) > 1 else key[0], value)
+    def _to_tensordict(self, readout: Readout | TensorDictBase) -> TensorDictBase:
+        if isinstance(readout, TensorDictBase):  # the CPU pool hands over a fresh copy, already nested
+            td = readout
+        else:
+            td = TensorDict({}, batch_size=[self.num_envs], device=self.device)
+            for key, value in readout.items():
+                td.set(key if len(key) > 1 else key[0], value)
         td.set("instruction", NonTensorStack(*self._instructions, batch_size=[self.num_envs]))
         return td
 
@@ -202,13 +206,17 @@ def make_env(
     seed: int | None = None,
     max_episode_steps: int | None = None,
     record_env_states: bool = False,
+    privileged: bool = True,
+    info_keys: tuple[str, ...] | list[str] | None = None,
     **env_kwargs: Any,
 ) -> ManiSkillEnv:
     """Make `num_envs` parallel envs of `task_id` as a TorchRL env with `batch_size=[num_envs]`.
 
     `record_env_states=True` adds the simulator state (`get_state_dict()`) under `env_states/...` at
     every step, for datasets that replay exactly. Extra keyword arguments go to the ManiSkill task
-    (e.g. `cue="none"` for PressButtonsInOrder-v1).
+    (e.g. `cue="none"` for PressButtonsInOrder-v1). `privileged=False` leaves out `privileged/...`
+    (only scripted experts read it) and `info_keys` keeps only those `info/...` keys (None: all):
+    both make a step cheaper on the CPU workers.
     """
     from hifvla_ms.envs.registry import check_task_id
 
@@ -229,6 +237,8 @@ def make_env(
         num_envs=num_envs if chosen == "gpu" else 1,
         max_episode_steps=max_episode_steps,
         record_env_states=record_env_states,
+        privileged=privileged,
+        info_keys=None if info_keys is None else tuple(info_keys),
         env_kwargs=dict(env_kwargs),
     )
     sim = ManiSkillSim(cfg) if chosen == "gpu" else CpuWorkerPool(cfg, num_envs)

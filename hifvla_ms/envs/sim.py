@@ -8,7 +8,8 @@ Read-out keys (tuples are nested TensorDict keys; leading dim is the sub-env):
   ("observation",)          float32 [N, D]   proprioception + task extras (obs="rgb") or full state (obs="state")
   ("rgb", <camera>)         uint8 [N, H, W, 3] one per requested camera (obs="rgb" only)
   ("info", <key>)           per-env task info from `evaluate()` (success, fail, subgoals, ...)
-  ("privileged", <key>)     privileged task state for scripted experts (tasks that define it)
+  ("info", <key>) only the `info_keys` asked for (None: all)
+  ("privileged", <key>)     privileged task state for scripted experts (tasks that define it; only with privileged=True)
   ("agent", <k>), ("extra", <k>...)  ManiSkill's structured proprioception (obs="rgb"), kept for datasets
   ("env_states", ...)       `get_state_dict()` leaves (only with `record_env_states=True`)
   ("episode_seed",)         int64 [N]
@@ -43,6 +44,11 @@ class SimConfig:
     num_envs: int = 1
     max_episode_steps: int | None = None
     record_env_states: bool = False
+    # What is read out per step (the simulator computes it either way; skipping saves the copy and,
+    # for `privileged`, the extra `privileged_state()` call): experts need privileged state, other
+    # policies do not; `info_keys=None` reads every per-env info key.
+    privileged: bool = True
+    info_keys: tuple[str, ...] | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
@@ -179,10 +185,18 @@ class ManiSkillSim:
                 # On physx_cuda the camera output is a view of SAPIEN's picture buffer, overwritten by
                 # the next render ("make a copy if needed"), and `.to(same device)` does not copy.
                 out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev, copy=True)
+        wanted = self.cfg.info_keys
+        if wanted is not None and not info.keys() >= set(wanted):
+            raise ValueError(
+                f"info_keys {sorted(set(wanted) - info.keys())} are not in {self.cfg.task_id}'s info "
+                f"(it has {sorted(info)}); pass a subset of those, or info_keys=None for all"
+            )
         for key, value in info.items():
+            if wanted is not None and key not in wanted:
+                continue
             if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == n:
                 out[("info", key)] = value.to(dev)
-        privileged = getattr(self.base, "privileged_state", None)
+        privileged = getattr(self.base, "privileged_state", None) if self.cfg.privileged else None
         if callable(privileged):
             for key, value in privileged().items():
                 out[("privileged", key)] = value.to(dev)

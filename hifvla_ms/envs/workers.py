@@ -1,34 +1,120 @@
 """N `physx_cpu` ManiSkill envs, one per worker process, behind the same interface as `ManiSkillSim`.
 
 ManiSkill refuses `num_envs > 1` on the CPU backend, so CPU parallelism means processes. Each worker
-holds a `ManiSkillSim` with one sub-env; the pool sends every command to all workers first and
-then gathers, so the workers step concurrently. We drive our own pipes (rather than gymnasium's
+holds a `ManiSkillSim` with one sub-env. We drive our own pipes (rather than gymnasium's
 AsyncVectorEnv) because the read-out is a dict of batched tensors plus privileged task state and
 instructions, and because partial resets with explicit seeds must reach only the chosen workers.
+
+Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
+  - At start-up every worker resets once (seed 0) to learn its read-out layout (keys, per-env
+    shapes, dtypes) and sends it with its metadata. The driver checks that all workers agree and
+    allocates ONE shared-memory block: per key an `[N, ...]` array (worker i owns row i), plus an
+    `[N, action_dim]` float32 action array. The layout is fixed from then on; a worker whose
+    read-out ever differs from it fails loudly instead of writing a wrong row.
+  - A step is one request and one reply per worker: the driver writes all actions into the shared
+    action array and sends a tiny `"step"` message to every worker (all first, so they step
+    concurrently); each worker reads its action row, steps, writes its read-out into its rows and
+    replies `("ok", None)`. No observation is pickled.
+  - A reset sends `("reset", seed)`; the reply carries the new episode's instruction.
+  - The pipes carry only these small control messages and error tracebacks.
+
+Invariants: the driver's returned tensors are copied out of shared memory (one `TensorDict.clone`
+of a template whose leaves are views of the shared arrays), so a step's tensors never change when
+the next step runs. Rows of workers that were not reset keep their last read-out (TorchRL merges a
+partial reset by its `"_reset"` mask).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import traceback
+from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
 from hifvla_ms.envs.sim import ManiSkillSim, Readout, SimConfig
+
+STEP_ONLY = (("reward",), ("terminated",), ("truncated",))
+# Step-only leaves are not in a reset's read-out, so the layout adds them: per-env shape () each.
+_STEP_ONLY_DTYPES = {("reward",): "float32", ("terminated",): "bool", ("truncated",): "bool"}
+_ALIGN = 64  # bytes; every array starts on a cache line
+
+Layout = list[tuple[tuple[str, ...], tuple[int, ...], str]]  # (key, per-env shape, numpy dtype str)
 
 
 class WorkerDiedError(RuntimeError):
     """A CPU env worker process exited or broke its pipe."""
 
 
+def _layout_of(readout: Readout) -> Layout:
+    """The fixed per-env layout of a single-env read-out (plus the step-only leaves)."""
+    layout = [(k, tuple(v.shape[1:]), str(v.cpu().numpy().dtype)) for k, v in readout.items()]
+    have = {k for k, _, _ in layout}
+    layout += [(k, (), d) for k, d in _STEP_ONLY_DTYPES.items() if k not in have]
+    return layout
+
+
+def _views(buf, layout: Layout, n: int, action_dim: int) -> tuple[dict, np.ndarray]:
+    """numpy views `[n, *shape]` of every layout key and of the action array, inside `buf`."""
+    views, offset = {}, 0
+    for key, shape, dtype in [*layout, (("__action__",), (action_dim,), "float32")]:
+        dt = np.dtype(dtype)
+        count = n * int(np.prod(shape, dtype=np.int64))
+        views[key] = np.ndarray((n, *shape), dtype=dt, buffer=buf, offset=offset)
+        offset += -(-count * dt.itemsize // _ALIGN) * _ALIGN
+    return views, views.pop(("__action__",))
+
+
+def _layout_bytes(layout: Layout, n: int, action_dim: int) -> int:
+    total = 0
+    for _, shape, dtype in [*layout, (None, (action_dim,), "float32")]:
+        count = n * int(np.prod(shape, dtype=np.int64))
+        total += -(-count * np.dtype(dtype).itemsize // _ALIGN) * _ALIGN
+    return max(total, 1)
+
+
+class _Rows:
+    """A worker's rows of the shared arrays; `write` checks the read-out against the fixed layout."""
+
+    def __init__(self, shm_name: str, layout: Layout, n: int, index: int, action_dim: int):
+        self.shm = shared_memory.SharedMemory(name=shm_name)
+        views, actions = _views(self.shm.buf, layout, n, action_dim)
+        self.rows = {k: torch.from_numpy(v[index : index + 1]) for k, v in views.items()}
+        self.action = torch.from_numpy(actions[index : index + 1])
+        self.keys = set(self.rows)
+
+    def write(self, readout: Readout, reset: bool) -> None:
+        expected = self.keys - set(STEP_ONLY) if reset else self.keys
+        if readout.keys() != expected:
+            raise RuntimeError(
+                "the env's read-out keys changed after start-up, which the fixed shared-memory layout "
+                f"cannot hold: extra {sorted(readout.keys() - expected)}, missing {sorted(expected - readout.keys())}"
+            )
+        for key, value in readout.items():
+            row = self.rows[key]
+            if value.shape != row.shape:
+                raise RuntimeError(
+                    f"read-out {key} changed shape from {tuple(row.shape)} to {tuple(value.shape)}"
+                )
+            row.copy_(value)
+
+    def close(self) -> None:
+        self.rows.clear()
+        self.action = None
+        self.shm.close()
+
+
 def _worker_main(conn: Connection, cfg: SimConfig) -> None:
     # One worker = one env; more than one torch thread per worker only oversubscribes the cores.
     torch.set_num_threads(1)
+    rows: _Rows | None = None
     try:
         sim = ManiSkillSim(cfg)
-        conn.send(("ok", _meta(sim)))
+        probe = sim.reset(np.zeros(1, dtype=np.int64))  # every real episode is reset with its own seed
+        conn.send(("ok", dict(_meta(sim), layout=_layout_of(probe))))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         return
@@ -38,10 +124,15 @@ def _worker_main(conn: Connection, cfg: SimConfig) -> None:
         except (EOFError, KeyboardInterrupt):
             break
         try:
-            if cmd == "reset":  # the new episode's instruction travels with its first observation
-                result = (_to_numpy(sim.reset(np.asarray([arg]), None)), sim.instructions)
-            elif cmd == "step":
-                result = _to_numpy(sim.step(arg[None]))
+            if cmd == "step":
+                rows.write(sim.step(rows.action.clone()), reset=False)  # the sim may keep the action
+                result = None
+            elif cmd == "reset":  # the new episode's instruction travels in the reply
+                rows.write(sim.reset(np.asarray([arg], dtype=np.int64), None), reset=True)
+                result = sim.instructions[0]
+            elif cmd == "attach":
+                rows = _Rows(*arg)
+                result = None
             elif cmd == "close":
                 sim.close()
                 conn.send(("ok", None))
@@ -51,6 +142,8 @@ def _worker_main(conn: Connection, cfg: SimConfig) -> None:
             conn.send(("ok", result))
         except BaseException:
             conn.send(("error", traceback.format_exc()))
+    if rows is not None:
+        rows.close()
     conn.close()
 
 
@@ -63,12 +156,12 @@ def _meta(sim: ManiSkillSim) -> dict:
     )
 
 
-def _to_numpy(readout: Readout) -> dict:
-    return {k: v.cpu().numpy() for k, v in readout.items()}
-
-
 class CpuWorkerPool:
-    """`num_envs` worker processes, each with one `physx_cpu` env; readouts are stacked on the CPU."""
+    """`num_envs` worker processes, each with one `physx_cpu` env, sharing one observation block.
+
+    `step`/`reset` return a `TensorDict` (batch `[num_envs]`, nested keys as in `sim.py`) freshly
+    copied out of shared memory.
+    """
 
     def __init__(self, cfg: SimConfig, num_envs: int, start_timeout_s: float = 300.0):
         if num_envs < 1:
@@ -79,6 +172,7 @@ class CpuWorkerPool:
         ctx = mp.get_context("spawn")  # fork after torch/Vulkan initialisation is unsafe
         self._conns: list[Connection] = []
         self._procs: list[mp.Process] = []
+        self._shm: shared_memory.SharedMemory | None = None
         worker_cfg = SimConfig(**{**cfg.__dict__, "num_envs": 1, "sim_backend": "physx_cpu"})
         for i in range(num_envs):
             parent, child = ctx.Pipe()
@@ -89,14 +183,39 @@ class CpuWorkerPool:
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
-        metas = [self._recv(i, timeout=start_timeout_s) for i in range(num_envs)]
-        meta = metas[0]
-        self.action_low, self.action_high = meta["action_low"], meta["action_high"]
-        self.max_episode_steps = meta["max_episode_steps"]
-        self.cameras = meta["cameras"]
         self.seeds = np.zeros(num_envs, dtype=np.int64)
-        self._last: list[dict] = [{} for _ in range(num_envs)]
         self._instructions: list[str] = [""] * num_envs
+        try:
+            metas = [self._recv(i, timeout=start_timeout_s) for i in range(num_envs)]
+            meta = metas[0]
+            self.action_low, self.action_high = meta["action_low"], meta["action_high"]
+            self.max_episode_steps = meta["max_episode_steps"]
+            self.cameras = meta["cameras"]
+            self._attach(meta["layout"], [m["layout"] for m in metas])
+        except BaseException:
+            self.close()  # a worker that failed to start must not leave the others running
+            raise
+
+    def _attach(self, layout: Layout, layouts: list[Layout]) -> None:
+        for i, other in enumerate(layouts):
+            if other != layout:
+                raise RuntimeError(
+                    f"env worker {i} reads out {other}, worker 0 reads out {layout}; same config expected"
+                )
+        n, action_dim = self.num_envs, len(self.action_low)
+        self._shm = shared_memory.SharedMemory(create=True, size=_layout_bytes(layout, n, action_dim))
+        views, actions = _views(self._shm.buf, layout, n, action_dim)
+        self._action = torch.from_numpy(actions)
+        # The template's leaves ARE the shared arrays; outputs are clones of it (see module docstring).
+        self._template = TensorDict(
+            {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()},
+            batch_size=[n],
+        )
+        self._reset_template = self._template.exclude(*(k[0] for k in STEP_ONLY))
+        for i in range(n):
+            self._send(i, "attach", (self._shm.name, layout, n, i, action_dim))
+        for i in range(n):
+            self._recv(i)
 
     # -- the ManiSkillSim interface ---------------------------------------------------------------
     @property
@@ -104,24 +223,24 @@ class CpuWorkerPool:
         """Per-env instructions as of each worker's last reset."""
         return list(self._instructions)
 
-    def reset(self, seeds: np.ndarray, env_idx: np.ndarray | None = None) -> Readout:
+    def reset(self, seeds: np.ndarray, env_idx: np.ndarray | None = None) -> TensorDict:
         idx = np.arange(self.num_envs) if env_idx is None else np.asarray(env_idx, dtype=np.int64)
         seeds = np.asarray(seeds, dtype=np.int64).reshape(len(idx))
         for i, s in zip(idx, seeds, strict=True):
             self._send(int(i), "reset", int(s))
         for i, s in zip(idx, seeds, strict=True):
-            self._last[int(i)], (self._instructions[int(i)],) = self._recv(int(i))
+            self._instructions[int(i)] = self._recv(int(i))
             self.seeds[int(i)] = s
         # Envs that were not reset report their last observation (TorchRL merges by the "_reset" mask).
-        return self._stack(reset=True)
+        return self._reset_template.clone()
 
-    def step(self, action: torch.Tensor | np.ndarray) -> Readout:
-        action = np.asarray(torch.as_tensor(action, dtype=torch.float32).cpu(), dtype=np.float32)
+    def step(self, action: torch.Tensor | np.ndarray) -> TensorDict:
+        self._action.copy_(torch.as_tensor(action, dtype=torch.float32).reshape(self._action.shape))
         for i in range(self.num_envs):
-            self._send(i, "step", action[i])
+            self._send(i, "step", None)
         for i in range(self.num_envs):
-            self._last[i] = self._recv(i)
-        return self._stack(reset=False)
+            self._recv(i)
+        return self._template.clone()
 
     def close(self) -> None:
         for i, (conn, proc) in enumerate(zip(self._conns, self._procs, strict=True)):
@@ -129,7 +248,7 @@ class CpuWorkerPool:
                 try:
                     self._send(i, "close", None)
                     self._recv(i, timeout=10)
-                except WorkerDiedError:
+                except (WorkerDiedError, RuntimeError):
                     pass
             proc.join(timeout=5)
             if proc.is_alive():
@@ -137,21 +256,20 @@ class CpuWorkerPool:
             conn.close()
         self._procs.clear()
         self._conns.clear()
+        if self._shm is not None:
+            self._template = self._reset_template = self._action = None  # drop views before unlinking
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
 
-    def __del__(self):  # best effort: never leave orphan simulators behind
+    def __del__(self):  # best effort: never leave orphan simulators or shared memory behind
         try:
-            if self._procs:
+            if self._procs or self._shm is not None:
                 self.close()
         except Exception:
             pass
 
     # -- plumbing ----------------------------------------------------------------------------------
-    def _stack(self, reset: bool) -> Readout:
-        keys = [
-            k for k in self._last[0] if not (reset and k in (("reward",), ("terminated",), ("truncated",)))
-        ]
-        return {k: torch.from_numpy(np.concatenate([d[k] for d in self._last], axis=0)) for k in keys}
-
     def _send(self, i: int, cmd: str, arg) -> None:
         try:
             self._conns[i].send((cmd, arg))

@@ -118,6 +118,7 @@ def run_task(
         image_size=image_size or req.image_size,
         seed=0,
         record_env_states=record,
+        privileged=req.privileged,  # only scripted experts read it: skip the read-out for the rest
         max_episode_steps=max_episode_steps,
         **(env_kwargs or {}),
     )
