@@ -35,9 +35,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from hifvla_ms.envs.sim import ManiSkillSim, Readout, SimConfig
+from hifvla_ms.envs.sim import STEP_ONLY_KEYS, ManiSkillSim, Readout, SimConfig
 
-STEP_ONLY = (("reward",), ("terminated",), ("truncated",))
 # Step-only leaves are not in a reset's read-out, so the layout adds them: per-env shape () each.
 _STEP_ONLY_DTYPES = {("reward",): "float32", ("terminated",): "bool", ("truncated",): "bool"}
 _ALIGN = 64  # bytes; every array starts on a cache line
@@ -87,7 +86,7 @@ class _Rows:
         self.keys = set(self.rows)
 
     def write(self, readout: Readout, reset: bool) -> None:
-        expected = self.keys - set(STEP_ONLY) if reset else self.keys
+        expected = self.keys - set(STEP_ONLY_KEYS) if reset else self.keys
         if readout.keys() != expected:
             raise RuntimeError(
                 "the env's read-out keys changed after start-up, which the fixed shared-memory layout "
@@ -211,7 +210,7 @@ class CpuWorkerPool:
             {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()},
             batch_size=[n],
         )
-        self._reset_template = self._template.exclude(*(k[0] for k in STEP_ONLY))
+        self._reset_template = self._template.exclude(*(k[0] for k in STEP_ONLY_KEYS))
         for i in range(n):
             self._send(i, "attach", (self._shm.name, layout, n, i, action_dim))
         for i in range(n):
