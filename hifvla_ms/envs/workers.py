@@ -209,6 +209,7 @@ class CpuWorkerPool:
         self._template = TensorDict(
             {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()},
             batch_size=[n],
+            device=self.device,
         )
         self._reset_template = self._template.exclude(*(k[0] for k in STEP_ONLY_KEYS))
         for i in range(n):
