@@ -114,8 +114,12 @@ KNOWN_VERSIONS = {"torch": "2.11.0", "numpy": "2.5.2", "huggingface-hub": "1.33.
 # sapien names opencv-python; the device's cv2 is opencv-python-headless. The device installs with
 # --no-deps (the device notes' recipe), and the dry run lets the headless build stand for it.
 PROVIDED_AS = {"opencv-python": "opencv-python-headless"}
-# Imported by the check modules only if installed (verified at build time by hiding each one).
-OPTIONAL = ("ray", "jedi")
+# Imported by the check modules only if installed (verified at build time by hiding each one). PyAV
+# is left home on purpose: its wheel (26 MiB after LZMA) and SAPIEN's (37 MiB) together exceed the
+# 60 MiB limit. Without it the device writes eval MP4s with OpenCV (evaluation/video.py), collects
+# with `--motion blockmatch`, and the codec comparison runs here on the frames it saves
+# (scripts/device_check.py codec-compare).
+OPTIONAL = ("ray", "jedi", "av")
 # Wheels re-packed with LZMA (pip reads any zip method CPython's zipfile does): sapien 49 -> 37 MiB.
 LZMA_OVER_MIB = 4.0
 MANI_SKILL = "mani-skill"

@@ -6,19 +6,37 @@
 # s7): carry `.devbundle/` (make device-bundle; make device-bundle-check proves it complete offline)
 # and, if `ldconfig -p | grep libvulkan` is empty there, the Vulkan loaders in `.gl/` (device notes).
 #
-# Not run on a GPU yet: no device was lent to the session that wrote it.
+# The checks live in scripts/device_check.py (one subcommand each). Before spending device time, run
+# the same script here on the CPU backend with small sizes:
+#     PY=.venv/bin/python DEVICE_CHECK_BACKEND=cpu DEVICE_CHECK_SMALL=1 DEVICE_CHECK_HIDE_AV=1 \
+#         OUT=/tmp/dc bash scripts/device_check.sh
+# PyAV is not bundled (it does not fit the 60 MiB beside SAPIEN): the codec half of check 8 runs
+# afterwards, where PyAV is, on the frames the device saved:
+#     python scripts/device_check.py codec-compare FILES_AT/blockmatch_frames.npz
+#
+# Not run on a GPU yet: no device was lent to the sessions that wrote it.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-/tmp/device_out}"; mkdir -p "$OUT"
 RESULTS="$OUT/results.txt"; : > "$RESULTS"
-if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
-if [ -d .devbundle ]; then
+BACKEND="${DEVICE_CHECK_BACKEND:-gpu}"
+PY="${PY:-python3}"  # the rehearsal here: PY=.venv/bin/python
+if [ -d .gl ] && [ "$BACKEND" = gpu ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
+if [ -d .devbundle ] && [ "$BACKEND" = gpu ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .devbundle/*.whl || exit 1
   export PYTHONPATH="/tmp/site:$(pwd)"
 else
   export PYTHONPATH="$(pwd)"
 fi
-nvidia-smi -L | tee "$OUT/gpu.txt"
+# The rehearsal can hide PyAV, as on the device: DEVICE_CHECK_HIDE_AV=1.
+[ "${DEVICE_CHECK_HIDE_AV:-0}" = 1 ] && export PYTHONPATH="$(pwd)/scripts/no_pyav:$PYTHONPATH"
+if [ "${DEVICE_CHECK_SMALL:-0}" = 1 ]; then  # the CPU rehearsal: same code, small sizes
+  N_EXPERT=2; N_PARTIAL=2; EVAL_EPISODES=3; EVAL_ENVS=2; COLLECT=2; N_STATE=2; N_RGB=2; TASKS_LIMIT=1; BM_ENVS=1; BM_STEPS=16
+else
+  N_EXPERT=64; N_PARTIAL=4; EVAL_EPISODES=50; EVAL_ENVS=16; COLLECT=16; N_STATE=256; N_RGB=64; TASKS_LIMIT=0; BM_ENVS=4; BM_STEPS=40
+fi
+CHECK="$PY scripts/device_check.py --backend $BACKEND"
+{ nvidia-smi -L 2>/dev/null || echo "no GPU (backend $BACKEND)"; } | tee "$OUT/gpu.txt"
 FAILED=0
 check() {  # check NAME TIMEOUT_S CMD...: run CMD, record pass/fail and its last output line
   local name=$1 limit=$2; shift 2
@@ -27,135 +45,38 @@ check() {  # check NAME TIMEOUT_S CMD...: run CMD, record pass/fail and its last
   echo "$status $name ($((SECONDS - t0)) s): $(tail -1 "$OUT/$name.log")" | tee -a "$RESULTS"
 }
 
-# 1. The batched expert solves >= 90% of each task at N=64 (one physx_cuda env per process: PhysX GPU
-#    cannot be re-initialised inside a process).
-TASKS=$(python3 -c "from hifvla_ms.envs import our_task_ids; print(*our_task_ids())")  # the registry
+# 1. The batched expert solves >= 90% of each task at N=64 (one process per task: PhysX GPU cannot be
+#    re-initialised inside a process). The task list is the registry's.
+TASKS=$($PY -c "from hifvla_ms.envs import our_task_ids; print(*our_task_ids())")
+[ "$TASKS_LIMIT" -gt 0 ] && TASKS=$(echo $TASKS | cut -d' ' -f1-"$TASKS_LIMIT")
 for task in $TASKS; do
-  check "expert_$task" 120 python3 - "$task" <<'PY'
-import sys, torch
-from hifvla_ms.envs import make_env
-from hifvla_ms.policies import ExpertPolicy
-task, n = sys.argv[1], 64
-env = make_env(task, num_envs=n, backend="gpu", obs="state", seed=0)
-policy = ExpertPolicy(task, n, device=env.device)
-td = env.reset(); success = torch.zeros(n, dtype=torch.bool, device=env.device)
-for _ in range(env.max_episode_steps):
-    td = env.step(policy(td))["next"]; success |= td["info", "success"]
-rate = success.float().mean().item()
-assert rate >= 0.9, f"{task}: expert success {rate:.1%} < 90% at N={n}"
-print(f"{task}: expert success {rate:.1%} at N={n}")
-PY
+  check "expert_$task" 120 $CHECK expert "$task" --num-envs $N_EXPERT
 done
 
-# 2. A partial reset gives env 1 its seed's initial state and leaves env 0 (state and latched targets) alone;
+# 2. A partial reset gives env 1 its seed's initial state and leaves env 0 (state, latched targets) alone;
 # 3. frames at step t are unchanged after step t+1 and differ from t+1 while the arm moves.
-check partial_reset_and_frames 120 python3 - <<'PY'
-import torch
-from tensordict import TensorDict
-from torchrl.envs.utils import step_mdp
-from hifvla_ms.envs import make_env
-from hifvla_ms.policies import ExpertPolicy
-task, n = "PressButtonsInOrder-v1", 4
-env = make_env(task, num_envs=n, backend="gpu", obs="rgb", cameras=("base",), image_size=128, seed=0)
-policy = ExpertPolicy(task, n, device=env.device)
-seeds = torch.arange(100, 100 + n, device=env.device)
-td = env.reset(TensorDict({"reset_seed": seeds}, batch_size=[n], device=env.device))
-initial = td["privileged"].clone()
-frames = []
-for _ in range(20):
-    out = env.step(policy(td)); frames.append((out["next", "rgb", "base"], out["next", "rgb", "base"].clone()))
-    td = step_mdp(out)
-for (live, copy) in frames:
-    assert torch.equal(live, copy), "a returned frame changed after later steps (render-buffer aliasing)"
-assert not torch.equal(frames[-2][1], frames[-1][1]), "consecutive frames identical while the arm moves"
-before = td["privileged"].clone(); subgoals = td["info", "subgoals"].clone()
-mask = torch.zeros(n, 1, dtype=torch.bool, device=env.device); mask[1] = True
-td = env.reset(td.set("_reset", mask).set("reset_seed", seeds))
-after = td["privileged"]
-for key in after.keys():
-    assert torch.allclose(after[key][1], initial[key][1], atol=1e-4), f"env 1 {key} is not its seed's initial state"
-    assert torch.equal(after[key][0], before[key][0]), f"env 0 {key} changed on env 1's reset"
-assert torch.equal(td["info", "subgoals"][0], subgoals[0]), "env 0's latched subgoals changed"
-print("partial reset and frame copies ok")
-PY
+check partial_reset_and_frames 120 $CHECK partial-reset --num-envs $N_PARTIAL
 
 # 4. The same seed's first RGB frame on GPU and CPU agree closely.
-check gpu_cpu_first_frame 180 python3 - <<'PY'
-import torch
-from hifvla_ms.envs import make_env
-def first(backend):
-    env = make_env("PressButtonsInOrder-v1", num_envs=1, backend=backend, obs="rgb", cameras=("base",), image_size=128, seed=7)
-    try:
-        return env.reset()["rgb", "base"][0].float().cpu()
-    finally:
-        env.close()
-if __name__ == "__main__":
-    gpu, cpu = first("gpu"), first("cpu")
-    diff = (gpu - cpu).abs().mean().item()
-    assert diff < 8.0, f"mean abs difference {diff:.2f} of 255 between GPU and CPU first frames"
-    print(f"first frame GPU vs CPU: mean abs difference {diff:.2f} / 255")
-PY
+check first_frame 180 $CHECK first-frame
 
-# 5. An evaluation with refills: 50 episodes on 16 envs, two videos.
-check eval_refills 240 python3 -m hifvla_ms.eval --policy expert --task PressButtonsInOrder-v1 \
-    --episodes-per-task 50 --num-envs 16 --backend gpu --video 2 --out "$OUT/eval_gpu"
-check eval_results 30 python3 -c "
-import json; r = json.load(open('$OUT/eval_gpu/results.json'))
-eps = [e for t in r['tasks'] for e in t['per_episode']] if isinstance(r['tasks'], list) else [e for t in r['tasks'].values() for e in t['per_episode']]
-assert len(eps) == 50, len(eps); print(f'{len(eps)} episodes, success {sum(e[\"success_once\"] for e in eps) / 50:.0%}')"
+# 5. An evaluation with refills (50 episodes on 16 envs: partial resets and a last partial round), two videos.
+check eval_refills 240 $PY -m hifvla_ms.eval --policy expert --task PressButtonsInOrder-v1 \
+    --episodes-per-task $EVAL_EPISODES --num-envs $EVAL_ENVS --backend $BACKEND --video 2 --out "$OUT/eval"
+check eval_results 30 $CHECK eval-results "$OUT/eval" --episodes $EVAL_EPISODES
 
-# 6. A collection of 16 episodes at N=16 with motion, which then validates.
-check collect 240 python3 -m hifvla_ms.collect --task PressButtonsInOrder-v1 --num-episodes 16 --num-envs 16 \
-    --backend gpu --cameras base --image-size 128 --motion mpeg4 --out "$OUT/collect_gpu"
-check validate 60 python3 -m hifvla_ms.data validate "$OUT/collect_gpu"
+# 6. A collection of 16 episodes at N=16 with motion (block matching: PyAV is not bundled), validated.
+check collect 240 $PY -m hifvla_ms.collect --task PressButtonsInOrder-v1 --num-episodes $COLLECT \
+    --num-envs $COLLECT --backend $BACKEND --cameras base --image-size 128 --motion blockmatch --out "$OUT/collect"
+check validate 60 $PY -m hifvla_ms.data validate "$OUT/collect"
 
 # 7. Throughput at N=256 (state) and N=64 (RGB, 128 px), env-steps/s.
-for spec in "state 256" "rgb 64"; do
-  set -- $spec
-  check "throughput_$1_$2" 120 python3 - "$1" "$2" <<'PY'
-import sys, time, torch
-from hifvla_ms.envs import make_env
-obs, n = sys.argv[1], int(sys.argv[2])
-env = make_env("PressButtonsInOrder-v1", num_envs=n, backend="gpu", obs=obs, cameras=("base",), image_size=128, seed=0)
-td = env.reset()
-for _ in range(5):
-    td = env.rand_step(td)["next"]
-torch.cuda.synchronize(); t0 = time.perf_counter()
-for _ in range(50):
-    td = env.rand_step(td)["next"]
-torch.cuda.synchronize()
-print(f"{obs} N={n}: {50 * n / (time.perf_counter() - t0):.0f} env-steps/s")
-PY
-done
+check throughput_state 120 $CHECK throughput state $N_STATE
+check throughput_rgb 120 $CHECK throughput rgb $N_RGB
 
-# 8. GPU block matching against the CPU codec on the same rendered (GPU) frames; and GPU against CPU
-#    block matching on them (the same torch code: they must agree to rounding).
-check blockmatch_vs_codec 120 python3 - <<'PY'
-import numpy as np, torch
-from torchrl.envs.utils import step_mdp
-from hifvla_ms.envs import make_env
-from hifvla_ms.motion import BlockMatchMotion, extract_video
-from hifvla_ms.motion.metrics import motion_agreement
-from hifvla_ms.policies import ExpertPolicy
-task = "PressButtonsInOrder-v1"
-env = make_env(task, num_envs=4, backend="gpu", obs="rgb", cameras=("base",), image_size=256, seed=0)
-policy = ExpertPolicy(task, 4, device=env.device)
-td = env.reset(); frames = [td["rgb", "base"][0]]
-for _ in range(40):
-    out = env.step(policy(td)); frames.append(out["next", "rgb", "base"][0]); td = step_mdp(out)
-gpu_frames = torch.stack(frames).permute(0, 3, 1, 2)  # [T+1, 3, H, W] on the GPU
-bm = BlockMatchMotion(radius=16, normalize=False)
-on_gpu = bm(gpu_frames[:-1], gpu_frames[1:]).cpu().numpy()
-cpu_frames = gpu_frames.cpu()
-on_cpu = bm(cpu_frames[:-1], cpu_frames[1:]).numpy()
-codec = extract_video(cpu_frames.permute(0, 2, 3, 1).numpy(), codec="mpeg4", normalize=False)[1:]
-same = motion_agreement(on_cpu, on_gpu)
-vs_codec = motion_agreement(codec, on_gpu)
-assert same["epe_all_px"] < 0.05, f"GPU and CPU block matching differ: {same}"
-# CPU figure on rendered rollouts (README, motion_agreement.py): cosine 0.74-0.81 on moving blocks.
-assert vs_codec["moving_fraction"] > 0 and vs_codec["cos_moving"] > 0.6, f"GPU block matching vs codec: {vs_codec}"
-print(f"GPU blockmatch vs CPU codec: EPE moving {vs_codec['epe_moving_px']:.2f} px, cosine {vs_codec['cos_moving']:.2f}; vs CPU blockmatch EPE {same['epe_all_px']:.3f} px")
-PY
+# 8. Block matching on the GPU against the CPU on the same rendered frames (the same torch code: they
+#    agree to rounding); the frames are saved for the codec comparison (`codec-compare`, where PyAV is).
+check blockmatch 120 $CHECK blockmatch --num-envs $BM_ENVS --steps $BM_STEPS --save "$OUT/blockmatch_frames.npz"
 
 {
   echo "# Device check"; echo; echo "GPU: $(head -1 "$OUT/gpu.txt")"; echo

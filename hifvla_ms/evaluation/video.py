@@ -1,10 +1,14 @@
-"""Evaluation videos: frames annotated with outcome and subgoal events, tiled, written as MP4 (PyAV)."""
+"""Evaluation videos: frames annotated with outcome and subgoal events, tiled, written as MP4.
+
+MP4s are encoded with PyAV (H.264 where libx264 is built in). Where PyAV is not installed (the GPU
+device machine: its 26 MiB wheel does not fit the 60 MiB device bundle beside SAPIEN), OpenCV's
+FFmpeg-backed `VideoWriter` writes MPEG-4 Part 2 instead, so `eval --video` works there too.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 
@@ -44,10 +48,15 @@ def tile(episodes: list[list[np.ndarray]]) -> list[np.ndarray]:
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
-    """Encode RGB frames as H.264 (or MPEG-4 where libx264 is missing) with PyAV."""
+    """Encode RGB frames as H.264 (or MPEG-4 where libx264 is missing) with PyAV, or as MPEG-4 with
+    OpenCV where PyAV is not installed."""
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
     h2, w2 = h - h % 2, w - w % 2  # yuv420p needs even sizes
+    try:
+        import av
+    except ImportError:
+        return _write_mp4_opencv(frames, path, fps, (h2, w2))
     codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, rate=fps)
@@ -59,4 +68,20 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+    return path
+
+
+def _write_mp4_opencv(frames: list[np.ndarray], path: Path, fps: int, size: tuple[int, int]) -> Path:
+    h2, w2 = size
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w2, h2))
+    if not writer.isOpened():
+        raise RuntimeError(
+            f"neither PyAV nor OpenCV can write {path}: install PyAV (`pip install av`) or an "
+            "OpenCV build with FFmpeg"
+        )
+    try:
+        for f in frames:
+            writer.write(cv2.cvtColor(np.ascontiguousarray(f[:h2, :w2, :3]), cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
     return path
