@@ -270,6 +270,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             cfg.num_envs,
             cfg.backend,
             cfg.warmup_calls,
+            cfg.device,
         )
         write_json_atomic(out / "sweep.json", sweep)
     return write_outputs(out)

@@ -246,3 +246,27 @@ def test_device_flag_auto_is_the_cpu_here_and_cuda_is_a_clear_error(tmp_path, ca
             code = exc.code
         assert code == 2
         assert "sees no CUDA device" in capsys.readouterr().err
+
+
+def test_history_sweep_builds_its_variants_where_device_says(tmp_path):
+    """`eval --history-sweep` times the checkpoint where `--device` puts it (it used to load on the CPU)."""
+    from hifvla_ms.evaluation.sweep import history_variants
+    from hifvla_ms.policies.checkpoint import save_checkpoint
+    from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats
+    from hifvla_ms.policies.models.vocab import build_vocab
+
+    vocab = build_vocab(["press the red button"])
+    cfg = HifConfig(image_size=64, motion_grid=4, history=2, chunk=4, vocab_size=len(vocab))
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "ckpt", HifPolicyModel(cfg, NormStats(vocab=vocab)))
+    rows = history_variants(str(path), ["motion", "frames"], [0, 2], device="cpu")
+    assert [(k, h, trained) for k, h, _, trained in rows] == [
+        ("motion", 0, False),
+        ("motion", 2, True),
+        ("frames", 0, False),
+        ("frames", 2, False),
+    ]
+    assert {p.device.type for _, _, m, _ in rows for p in m.parameters()} == {"cpu"}
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cuda"):
+            history_variants(str(path), ["motion"], [0], device="cuda")

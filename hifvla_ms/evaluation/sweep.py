@@ -21,12 +21,14 @@ import torch
 from hifvla_ms.evaluation.stats import percentiles_ms
 
 
-def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
-    """[(kind, h, model, trained)] for the sweep, built from the checkpoint's config."""
-    from hifvla_ms.policies.checkpoint import load_checkpoint
+def history_variants(checkpoint: str, kinds: list[str], lengths: list[int], device: str = "cpu"):
+    """[(kind, h, model, trained)] for the sweep, built from the checkpoint's config, on `device`
+    (`--device`: `auto` is CUDA where present), so latency is timed where evaluation runs."""
+    from hifvla_ms.policies.checkpoint import load_checkpoint, resolve_device
     from hifvla_ms.policies.models import PolicyConfig
 
-    trained = load_checkpoint(checkpoint)
+    dev = resolve_device(device)
+    trained = load_checkpoint(checkpoint, dev)
     base = trained.config
     rows = []
     for kind in kinds:
@@ -42,7 +44,7 @@ def history_variants(checkpoint: str, kinds: list[str], lengths: list[int]):
                 model = trained
             else:
                 torch.manual_seed(0)
-                model = cfg.model_class()(cfg, trained.stats).eval()
+                model = cfg.model_class()(cfg, trained.stats).to(dev).eval()
             rows.append((kind, h, model, same))
     return rows
 
@@ -56,6 +58,7 @@ def run_sweep(
     num_envs: int,
     backend: str,
     warmup_calls: int,
+    device: str = "cpu",
 ) -> list[dict]:
     """Evaluate every history variant on `episodes` episodes of one task row; return the sweep rows."""
     from hifvla_ms.evaluation.runner import run_task
@@ -64,7 +67,7 @@ def run_sweep(
     key, task_id, kwargs, seeds = task_row
     units = list(enumerate(seeds[:episodes]))
     rows = []
-    for kind, h, model, trained in history_variants(checkpoint, kinds, lengths):
+    for kind, h, model, trained in history_variants(checkpoint, kinds, lengths, device):
         run = run_task(
             task_id,
             units,
