@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         f"[demo] expert: success {o['success_once']:.0%} over {o['episodes']} episodes; "
         f"report: {eval_dir / 'report.md'}"
     )
-    from hifvla_ms.train import TrainConfig, train
+    from hifvla_ms.training.pipeline import TrainConfig, train
 
     ckpt = train(
         TrainConfig(

@@ -115,7 +115,7 @@ def policy_factory(
     if "://" not in spec and spec not in ("expert", "random"):
         kwargs["device"] = resolve_device(device)
     if spec.startswith("openpi://"):
-        from hifvla_ms.evaluation.client import load_obs_map
+        from hifvla_ms.policies.client import load_obs_map
 
         kwargs = dict(obs_map=load_obs_map(obs_map), replan_steps=replan_steps)
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)

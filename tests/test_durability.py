@@ -99,7 +99,7 @@ def test_consolidate_killed_at_any_point_loses_nothing(tmp_path, monkeypatch, ca
 # -- checkpoints: RUN/ckpt/<step>/ and an atomically switched `last` ------------------------------
 @pytest.fixture(scope="module")
 def tiny_model():
-    from hifvla_ms.train import TrainConfig, build_model
+    from hifvla_ms.training.pipeline import TrainConfig, build_model
     from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
     data = SyntheticWindows(num_windows=4, image_size=32, history=2, chunk=4)

@@ -17,7 +17,8 @@ from hifvla_ms.data.loader import WindowDataset
 from hifvla_ms.data.validate import DatasetError
 from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint, requirements_of
 from hifvla_ms.policies.history import HistorySupplier
-from hifvla_ms.train import TrainConfig, main, train
+from hifvla_ms.train import main
+from hifvla_ms.training.pipeline import TrainConfig, train
 from hifvla_ms.training.synthetic import TINY_MODEL
 
 torch.set_num_threads(1)

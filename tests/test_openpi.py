@@ -15,11 +15,11 @@ from openpi_tools import openpi_python, run_script, start_script
 from tensordict import NonTensorStack, TensorDict
 
 from hifvla_ms.eval import EvalConfig, evaluate, parse_args
-from hifvla_ms.evaluation.client import RemotePolicy, load_obs_map
-from hifvla_ms.evaluation.protocol import RemotePolicyError, packb, unpackb
 from hifvla_ms.evaluation.server import PolicyServer, ServerLimits
 from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint
+from hifvla_ms.policies.client import RemotePolicy, load_obs_map
 from hifvla_ms.policies.history import HistorySupplier
+from hifvla_ms.policies.protocol import RemotePolicyError, packb, unpackb
 from hifvla_ms.policies.registry import policy_builder
 
 BUTTONS = "PressButtonsInOrder-v1"
@@ -29,7 +29,7 @@ PROMPT = "press the red button, then the green button, then the blue button"
 @pytest.fixture(scope="module")
 def hif_checkpoint(tmp_path_factory):
     """A hif checkpoint trained for a few steps on synthetic windows (64 px, 2-step motion, chunk 4)."""
-    from hifvla_ms.train import TrainConfig, train
+    from hifvla_ms.training.pipeline import TrainConfig, train
     from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
     out = tmp_path_factory.mktemp("hif") / "run"

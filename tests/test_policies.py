@@ -155,7 +155,7 @@ def test_load_policy_specs(tmp_path):
         load_policy("expert", num_envs=2)
     with pytest.raises(ValueError, match="no policy handler for grpc://"):
         load_policy("grpc://localhost:8765", num_envs=2)
-    from hifvla_ms.evaluation.protocol import RemotePolicyError
+    from hifvla_ms.policies.protocol import RemotePolicyError
 
     with pytest.raises(RemotePolicyError, match="cannot reach the policy server"):
         load_policy(f"ws://127.0.0.1:{_closed_port()}", num_envs=2, timeout_s=5)

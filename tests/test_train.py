@@ -9,7 +9,8 @@ import torch
 from safetensors.torch import load_file
 
 from hifvla_ms.policies.checkpoint import resolve_checkpoint_dir
-from hifvla_ms.train import TrainConfig, make_dagger, parse_args, train
+from hifvla_ms.train import parse_args
+from hifvla_ms.training.pipeline import TrainConfig, make_dagger, train
 from hifvla_ms.training.synthetic import TINY_MODEL, SyntheticWindows
 
 torch.set_num_threads(1)
@@ -99,7 +100,7 @@ def test_cli_parses():
         True,
         True,
     )
-    assert cfg.model_overrides == {"dim": 96}
+    assert cfg.dim == 96 and cfg.architecture() == {"dim": 96}
 
 
 def test_optimiser_and_dagger_mixing_flags_reach_the_config_with_the_dataclass_defaults():
@@ -131,8 +132,8 @@ def test_optimiser_and_dagger_mixing_flags_reach_the_config_with_the_dataclass_d
 
 
 def test_dagger_round_adds_expert_labels_from_policy_states(data, tmp_path):
-    from hifvla_ms.train import build_model, train_step
     from hifvla_ms.training.data import OfflineBatches
+    from hifvla_ms.training.pipeline import build_model, train_step
 
     cfg = config(tmp_path, "dagger", dagger=True, task="PressButtonsInOrder-v1", num_envs=2)
     model = build_model(cfg, data)

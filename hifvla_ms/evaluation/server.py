@@ -1,6 +1,6 @@
 """`PolicyServer`: serve a `BatchedPolicy` to our evaluator and to any openpi client.
 
-Wire format and request kinds: `hifvla_ms.evaluation.protocol`. Invariants:
+Wire format and request kinds: `hifvla_ms.policies.protocol`. Invariants:
 
 * One `make_policy(n)` instance per (connection, session, num_envs) for batched requests, and one
   `make_policy(1)` per connection for single-observation (openpi) requests; `make_policy` is
@@ -24,6 +24,7 @@ Wire format and request kinds: `hifvla_ms.evaluation.protocol`. Invariants:
 from __future__ import annotations
 
 import hmac
+import os
 import threading
 import time
 import traceback
@@ -36,7 +37,10 @@ from tensordict import NonTensorStack, TensorDict
 from websockets.exceptions import ConnectionClosed
 
 from hifvla_ms.data.state import STATE_KEYS, STATE_WIDTHS
-from hifvla_ms.evaluation.protocol import (
+from hifvla_ms.flags import Device, flag
+from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
+from hifvla_ms.policies.history import HistorySupplier
+from hifvla_ms.policies.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     ERROR_CLOSE_CODE,
     PROMPT_KEY,
@@ -46,8 +50,6 @@ from hifvla_ms.evaluation.protocol import (
     packb,
     unpackb,
 )
-from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
-from hifvla_ms.policies.history import HistorySupplier
 
 BUSY_CLOSE_CODE = 1013  # websocket "try again later"
 
@@ -306,3 +308,60 @@ class PolicyServer:
             self._server.shutdown()
         if self._thread is not None:
             self._thread.join(timeout=5)
+
+
+@dataclass
+class ServeConfig:
+    """What `python -m hifvla_ms.serve` serves, and how; the fields are its flags."""
+
+    policy: str = flag("", help="a checkpoint path, or expert | random", required=True)
+    task: str | None = flag(None, help="task id (needed for the scripted expert)")
+    host: str = flag("127.0.0.1", help="bind address (loopback: this machine only)")
+    port: int = flag(8000, help="TCP port (0: any free port)")
+    seed: int = flag(0, help="seed of the expert's noise / the random policy")
+    device: Device = flag("auto", help="where a checkpoint runs (auto: CUDA where present)")
+    max_message_mb: float = flag(DEFAULT_MAX_MESSAGE_BYTES / 2**20, help="largest message accepted, MiB")
+    max_num_envs: int = flag(ServerLimits.max_num_envs, help="largest num_envs of a batched session")
+    max_sessions_per_connection: int = flag(
+        ServerLimits.max_sessions_per_connection, help="batched sessions one connection may open"
+    )
+    max_connections: int = flag(ServerLimits.max_connections, help="open connections at once")
+    api_key: str | None = flag(
+        None,
+        help="require 'Authorization: Api-Key KEY' (openpi's client header); unset: $HIFVLA_API_KEY",
+    )
+
+    def check(self) -> None:
+        """Raise ValueError naming the fix for settings that cannot serve."""
+        if self.policy == "expert" and not self.task:
+            raise ValueError("--policy expert needs --task")
+        if min(self.max_num_envs, self.max_sessions_per_connection, self.max_connections) < 1:
+            raise ValueError(
+                "--max-num-envs, --max-sessions-per-connection and --max-connections must be >= 1"
+            )
+
+
+def server_for(cfg: ServeConfig) -> PolicyServer:
+    """The `PolicyServer` of `cfg` (not started); a checkpoint's weights are loaded once, here.
+
+    Raises FileNotFoundError / ValueError for a policy that cannot be built."""
+    from hifvla_ms.policies.checkpoint import resolve_device
+    from hifvla_ms.policies.registry import policy_builder
+
+    cfg.check()
+    kwargs: dict = {"seed": cfg.seed} if cfg.policy in ("expert", "random") else {}
+    if "://" not in cfg.policy and cfg.policy not in ("expert", "random"):
+        kwargs["device"] = resolve_device(cfg.device)
+    api_key = cfg.api_key if cfg.api_key is not None else os.environ.get("HIFVLA_API_KEY")
+    return PolicyServer(
+        policy_builder(cfg.policy, cfg.task, **kwargs),
+        host=cfg.host,
+        port=cfg.port,
+        limits=ServerLimits(
+            max_num_envs=cfg.max_num_envs,
+            max_sessions_per_connection=cfg.max_sessions_per_connection,
+            max_connections=cfg.max_connections,
+            max_message_bytes=int(cfg.max_message_mb * 2**20),
+            api_key=api_key or None,
+        ),
+    )

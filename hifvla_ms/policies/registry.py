@@ -19,13 +19,13 @@ PolicyFactory = Callable[..., BatchedPolicy]
 
 
 def _remote(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
-    from hifvla_ms.evaluation.client import RemotePolicy
+    from hifvla_ms.policies.client import RemotePolicy
 
     return RemotePolicy(spec, num_envs=num_envs, task_id=task_id, **kw)
 
 
 def _openpi(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
-    from hifvla_ms.evaluation.client import OpenpiPolicy
+    from hifvla_ms.policies.client import OpenpiPolicy
 
     return OpenpiPolicy(spec, num_envs=num_envs, task_id=task_id, **kw)
 

@@ -1,21 +1,17 @@
-"""`python -m hifvla_ms.train`: behaviour cloning (and optional DAgger) of hif / markov / framestack.
+"""The training pipeline: behaviour cloning (and optional DAgger) of a registered policy type.
 
-    python -m hifvla_ms.train --data DIR [DIR ...] --model hif|markov|framestack --history 8 --chunk 8
-        --steps N --batch-size B --out RUN_DIR [--resume] [--seed S] [--cameras base]
-        [--no-foresight] [--history-at-input] [--dim 64 --layers 2 ...]
-        [--dagger --task T --num-envs K --dagger-rounds R --dagger-steps S --dagger-frames F]
-
-Writes RUN_DIR/log.jsonl (one JSON line per logged step), RUN_DIR/loss.png and RUN_DIR/ckpt/<step>/
-(weights, config, stats, optimizer and RNG state) with RUN_DIR/ckpt/last pointing at the newest (see
-`hifvla_ms.policies.checkpoint`). `--resume` continues from RUN_DIR/ckpt/last with the same step
+`train(TrainConfig(...))` is what `python -m hifvla_ms.train`, the demo and the tests run. It writes
+RUN_DIR/log.jsonl (one JSON line per logged step), RUN_DIR/loss.png and RUN_DIR/ckpt/<step>/
+(weights, config, stats, optimizer and RNG state) with RUN_DIR/ckpt/last pointing at the newest
+(see `hifvla_ms.policies.checkpoint`). `resume` continues from RUN_DIR/ckpt/last with the same step
 counter, optimizer and sampler state. The loop in `train()` reads top to bottom: setup, offline
-steps, then DAgger rounds (collect with the current policy, label with the expert, train on a
-mix of offline windows and the replay buffer).
+steps, then DAgger rounds (collect with the current policy, label with the expert, train on a mix
+of offline windows and the replay buffer). `TrainConfig`'s `flag(...)` fields are the CLI's flags
+(`hifvla_ms.flags`): their help and defaults are spelled only here.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -25,6 +21,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from hifvla_ms.flags import Backend, Device, flag
 from hifvla_ms.policies.checkpoint import (
     has_checkpoint,
     load_checkpoint,
@@ -36,54 +33,92 @@ from hifvla_ms.policies.checkpoint import (
 from hifvla_ms.policies.models import HifPolicyModel, PolicyConfig, num_parameters
 from hifvla_ms.training.dagger import REPLAY_FILE, load_replay, save_replay
 from hifvla_ms.training.data import (
-    MotionSourceMismatch,
     OfflineBatches,
     check_motion_source,
     compute_stats,
     model_config_for,
 )
 
+# CLI flag -> policy-config field of the architecture flags (None: the policy type's default)
+ARCHITECTURE_FLAGS = dict(
+    dim="dim",
+    heads="heads",
+    layers="expert_layers",
+    insight_layers="insight_layers",
+    hindsight_layers="hindsight_layers",
+)
+
+
+def _type_default(_) -> str:  # how --help shows an architecture flag left unset
+    return "the policy type's"
+
 
 @dataclass
 class TrainConfig:
-    """One training run; fields mirror the command-line flags."""
+    """One training run. The `flag(...)` fields are `python -m hifvla_ms.train`'s flags."""
 
-    data: list[Path] = field(default_factory=list)
-    out: Path = Path("outputs/train")
-    model: str = "hif"
-    history: int = 8
-    chunk: int = 8
-    cameras: list[str] | None = None  # None: the dataset's cameras
-    no_foresight: bool = False
-    history_at_input: bool = False
-    model_overrides: dict = field(default_factory=dict)  # other HifConfig fields (dim, expert_layers, ...)
-    steps: int = 1000
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    seed: int = 0
-    resume: bool = False
-    log_every: int = 10
-    ckpt_every: int = 500
-    max_episodes: int | None = None
-    allow_motion_mismatch: bool = False  # resume / mix data whose motion source differs
-    num_threads: int | None = None
-    device: str = "auto"  # where the model trains: auto (CUDA where present) | cpu | cuda
+    data: list[Path] = flag(
+        default_factory=list, help="collected dataset folders or .h5 files", required=True
+    )
+    out: Path = flag(Path("outputs/train"), help="run folder", required=True)
+    model: str = flag("hif", help="registered policy type", choices=PolicyConfig.choices)
+    history: int = flag(8, help="history length h (motion grids or stacked frames)")
+    chunk: int = flag(8, help="actions predicted per step (action chunk)")
+    cameras: list[str] | None = flag(
+        None, help="cameras the policy sees, comma-separated", comma=True, show=lambda _: "base"
+    )
+    no_foresight: bool = flag(False, help="drop the foresight (future motion) target")
+    history_at_input: bool = flag(False, help="feed the history at the input instead of the hindsight expert")
+    dim: int | None = flag(None, help="model width", show=_type_default)
+    heads: int | None = flag(None, help="attention heads", show=_type_default)
+    layers: int | None = flag(None, help="joint expert blocks", show=_type_default)
+    insight_layers: int | None = flag(None, help="insight blocks", show=_type_default)
+    hindsight_layers: int | None = flag(None, help="hindsight blocks", show=_type_default)
+    model_overrides: dict = field(default_factory=dict)  # any other policy-config field (programmatic)
+    steps: int = flag(1000, help="gradient steps of the offline phase")
+    batch_size: int = flag(32, help="windows per gradient step")
+    lr: float = flag(3e-4, help="AdamW learning rate")
+    weight_decay: float = flag(0.01, help="AdamW weight decay")
+    grad_clip: float = flag(1.0, help="gradient norm clip")
+    seed: int = flag(0, help="seed of the weights, the sampler and the DAgger env")
+    resume: bool = flag(False, help="continue the run in --out from RUN_DIR/ckpt/last")
+    log_every: int = flag(10, help="steps between log.jsonl rows")
+    ckpt_every: int = flag(500, help="steps between checkpoints")
+    max_episodes: int | None = flag(None, help="use only the first N episodes of the data")
+    allow_motion_mismatch: bool = flag(
+        False, help="resume a checkpoint on (or mix) data whose motion source (mpeg4/h264/blockmatch) differs"
+    )
+    num_threads: int | None = flag(None, help="torch CPU threads", show=lambda _: "torch's")
+    device: Device = flag("auto", help="where the model trains (auto: CUDA where present)")
     # DAgger
-    dagger: bool = False
-    task: str | None = None
-    num_envs: int = 2
-    dagger_rounds: int = 1
-    dagger_steps: int = 100  # gradient steps after each round
-    dagger_frames: int = 256  # env steps collected per round (all envs together)
-    dagger_fraction: float = 0.5  # share of each batch drawn from the replay buffer
-    dagger_buffer_size: int = 100_000
-    backend: str = "auto"  # the DAgger env: auto | cpu | gpu, as in collect and eval
+    dagger: bool = flag(False, help="after the offline steps, run DAgger rounds on --task")
+    task: str | None = flag(None, help="DAgger env: Task-v1 or Task-v1:variant")
+    num_envs: int = flag(2, help="DAgger envs stepped together")
+    dagger_rounds: int = flag(1, help="DAgger rounds")
+    dagger_steps: int = flag(100, help="gradient steps after each DAgger round")
+    dagger_frames: int = flag(256, help="env steps collected per DAgger round (all envs together)")
+    dagger_fraction: float = flag(0.5, help="share of each batch drawn from the DAgger replay buffer")
+    dagger_buffer_size: int = flag(100_000, help="DAgger replay buffer capacity in samples")
+    backend: Backend = flag("auto", help="DAgger env backend, as in collect and eval")
 
     @property
     def total_steps(self) -> int:
         return self.steps + (self.dagger_rounds * self.dagger_steps if self.dagger else 0)
+
+    def architecture(self) -> dict:
+        """Policy-config fields set by the architecture flags and `model_overrides`."""
+        flags = {ARCHITECTURE_FLAGS[k]: getattr(self, k) for k in ARCHITECTURE_FLAGS}
+        return {**{k: v for k, v in flags.items() if v is not None}, **self.model_overrides}
+
+    def check(self) -> None:
+        """Raise ValueError naming the fix for flag combinations that cannot run."""
+        if self.dagger:
+            if not self.task:
+                raise ValueError("--dagger needs --task (the env whose expert labels the visited states)")
+            from hifvla_ms.specs import resolve_task_key
+
+            resolve_task_key(self.task)  # UnknownTaskError (a ValueError) lists the known ids
+        resolve_device(self.device)
 
 
 def make_dataset(cfg: TrainConfig):
@@ -112,7 +147,7 @@ def build_model(cfg: TrainConfig, dataset) -> HifPolicyModel:
         cameras=cfg.cameras,
         no_foresight=cfg.no_foresight,
         history_at_input=cfg.history_at_input,
-        **cfg.model_overrides,
+        **cfg.architecture(),
     )
     return config.model_class()(config, stats)  # the registered policy type's network
 
@@ -303,146 +338,3 @@ def make_dagger(cfg: TrainConfig, model: HifPolicyModel, seed_offset: int = 0):
     expert = make_expert(task_id, num_envs=cfg.num_envs, device=env.device)
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.dagger_buffer_size), batch_size=None)
     return DaggerCollector(env, policy, expert), buffer
-
-
-def parse_args(argv: list[str] | None = None) -> TrainConfig:
-    p = argparse.ArgumentParser(prog="python -m hifvla_ms.train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", nargs="+", required=True, help="collected dataset folders or .h5 files")
-    p.add_argument("--out", required=True, type=Path, help="run folder")
-    p.add_argument(
-        "--model",
-        choices=PolicyConfig.choices(),
-        default="hif",
-        help="registered policy type (default: %(default)s)",
-    )
-    p.add_argument("--history", type=int, default=8)
-    p.add_argument("--chunk", type=int, default=8)
-    p.add_argument("--cameras", default=None, help="comma-separated, default: base")
-    p.add_argument("--no-foresight", action="store_true")
-    p.add_argument("--history-at-input", action="store_true")
-    p.add_argument("--dim", type=int, default=None)
-    p.add_argument("--heads", type=int, default=None)
-    p.add_argument("--layers", type=int, default=None, help="joint expert blocks")
-    p.add_argument("--insight-layers", type=int, default=None)
-    p.add_argument("--hindsight-layers", type=int, default=None)
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=3e-4)
-    d = TrainConfig  # defaults come from the config dataclass, spelled once there
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW (default: %(default)s)")
-    p.add_argument(
-        "--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (default: %(default)s)"
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--log-every", type=int, default=10)
-    p.add_argument("--ckpt-every", type=int, default=500)
-    p.add_argument("--max-episodes", type=int, default=None)
-    p.add_argument("--num-threads", type=int, default=None)
-    p.add_argument(
-        "--device",
-        choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="where the model trains (auto: CUDA where present)",
-    )
-    p.add_argument(
-        "--allow-motion-mismatch",
-        action="store_true",
-        help="resume a checkpoint on (or mix) data whose motion source (mpeg4/h264/blockmatch) differs",
-    )
-    p.add_argument("--dagger", action="store_true")
-    p.add_argument("--task", default=None, help="DAgger env: Task-v1 or Task-v1:variant")
-    p.add_argument("--num-envs", type=int, default=2)
-    p.add_argument("--dagger-rounds", type=int, default=1)
-    p.add_argument("--dagger-steps", type=int, default=100)
-    p.add_argument("--dagger-frames", type=int, default=256)
-    p.add_argument(
-        "--dagger-fraction",
-        type=float,
-        default=d.dagger_fraction,
-        help="share of each batch drawn from the DAgger replay buffer (default: %(default)s)",
-    )
-    p.add_argument(
-        "--dagger-buffer-size",
-        type=int,
-        default=d.dagger_buffer_size,
-        help="DAgger replay buffer capacity in samples (default: %(default)s)",
-    )
-    p.add_argument("--backend", choices=("auto", "cpu", "gpu"), default="auto", help="DAgger env backend")
-    a = p.parse_args(argv)
-    if a.dagger:
-        if not a.task:
-            p.error("--dagger needs --task (the env whose expert labels the visited states)")
-        from hifvla_ms.specs import resolve_task_key
-
-        try:
-            resolve_task_key(a.task)
-        except ValueError as exc:  # includes UnknownTaskError, which lists the known ids
-            p.error(str(exc))
-    try:
-        resolve_device(a.device)
-    except ValueError as exc:
-        p.error(str(exc))
-    overrides = {
-        k: v
-        for k, v in dict(
-            dim=a.dim,
-            heads=a.heads,
-            expert_layers=a.layers,
-            insight_layers=a.insight_layers,
-            hindsight_layers=a.hindsight_layers,
-        ).items()
-        if v is not None
-    }
-    return TrainConfig(
-        data=[Path(d) for d in a.data],
-        out=a.out,
-        model=a.model,
-        history=a.history,
-        chunk=a.chunk,
-        cameras=a.cameras.split(",") if a.cameras else None,
-        no_foresight=a.no_foresight,
-        history_at_input=a.history_at_input,
-        model_overrides=overrides,
-        steps=a.steps,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        weight_decay=a.weight_decay,
-        grad_clip=a.grad_clip,
-        seed=a.seed,
-        resume=a.resume,
-        log_every=a.log_every,
-        ckpt_every=a.ckpt_every,
-        max_episodes=a.max_episodes,
-        num_threads=a.num_threads,
-        device=a.device,
-        allow_motion_mismatch=a.allow_motion_mismatch,
-        dagger=a.dagger,
-        task=a.task,
-        num_envs=a.num_envs,
-        dagger_rounds=a.dagger_rounds,
-        dagger_steps=a.dagger_steps,
-        dagger_frames=a.dagger_frames,
-        dagger_fraction=a.dagger_fraction,
-        dagger_buffer_size=a.dagger_buffer_size,
-        backend=a.backend,
-    )
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Exit 0 on success, 2 for bad input (unreadable data, an --out that holds a run)."""
-    from hifvla_ms.data.validate import DatasetError
-    from hifvla_ms.policies.checkpoint import CheckpointError
-
-    cfg = parse_args(argv)
-    try:
-        ckpt = train(cfg)
-    except (MotionSourceMismatch, DatasetError, CheckpointError, FileExistsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"checkpoint: {ckpt}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -11,7 +11,7 @@
   a server error (openpi's text frame) ends only that env's episode, as a `policy_error` whose
   detail the runner reads from `env_errors`.
 
-Wire format: `hifvla_ms.evaluation.protocol`. An API key comes from `api_key=` or the
+Wire format: `hifvla_ms.policies.protocol`. An API key comes from `api_key=` or the
 `HIFVLA_API_KEY` environment variable and is sent as openpi's client sends it
 (`Authorization: Api-Key KEY`).
 """
@@ -31,7 +31,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from hifvla_ms.evaluation.protocol import (
+from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
+from hifvla_ms.policies.checkpoint import instruction_strings
+from hifvla_ms.policies.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     PROTOCOL,
     RemotePolicyError,
@@ -39,8 +41,6 @@ from hifvla_ms.evaluation.protocol import (
     packb,
     unpackb,
 )
-from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
-from hifvla_ms.policies.checkpoint import instruction_strings
 
 if sys.version_info >= (3, 11):
     import tomllib
