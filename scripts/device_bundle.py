@@ -120,8 +120,13 @@ PROVIDED_AS = {"opencv-python": "opencv-python-headless"}
 # with `--motion blockmatch`, and the codec comparison runs here on the frames it saves
 # (scripts/device_check.py codec-compare).
 OPTIONAL = ("ray", "jedi", "av")
+# Declared requirements of a bundled wheel that nothing imports (hidden above, the check modules
+# still import): not carried, and a placeholder stands for them in the dry run, as for the device's
+# own packages. jedi is IPython's completion engine (4.7 MiB); the device installs with --no-deps.
+NOT_CARRIED = ("jedi",)
 # Wheels re-packed with LZMA (pip reads any zip method CPython's zipfile does): sapien 49 -> 37 MiB.
 LZMA_OVER_MIB = 4.0
+CALL_LIMIT_MIB = 64  # what one device call carries: the working tree plus the carried paths
 MANI_SKILL = "mani-skill"
 
 
@@ -298,7 +303,7 @@ def build(limit_mib: float) -> int:
     for old in BUNDLE.glob("*.whl"):
         old.unlink()
     with tempfile.TemporaryDirectory() as tmp:
-        full = {k: v for k, v in dists.items() if k != norm(MANI_SKILL)}
+        full = {k: v for k, v in dists.items() if k != norm(MANI_SKILL) and k not in NOT_CARRIED}
         download(full, BUNDLE)
         download({norm(MANI_SKILL): dists[norm(MANI_SKILL)]}, Path(tmp))
         ms_imports = imported_distributions(
@@ -318,10 +323,31 @@ def report(limit_mib: float) -> int:
     for p in wheels:
         print(f"{p.stat().st_size / 2**20:8.2f} MiB  {p.name}")
     print(f"{total:8.2f} MiB  total in {BUNDLE} ({len(wheels)} wheels; limit {limit_mib:g} MiB)")
+    tree = working_tree_mib()
+    print(
+        f"{tree + total:8.2f} MiB  with the working tree that travels too ({tree:.2f} MiB; a call carries 64)"
+    )
     if total > limit_mib:
         print(f"error: the bundle is {total - limit_mib:.1f} MiB over the limit", file=sys.stderr)
         return 1
+    if tree + total > CALL_LIMIT_MIB:
+        print(
+            f"error: bundle and working tree exceed the {CALL_LIMIT_MIB} MiB a call carries", file=sys.stderr
+        )
+        return 1
     return 0
+
+
+def working_tree_mib() -> float:
+    """MiB of what a device call sends besides the carried paths: tracked and untracked-not-ignored files."""
+    got = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT,
+        capture_output=True,
+        check=True,
+    )
+    paths = [ROOT / p for p in got.stdout.decode().split("\0") if p]
+    return sum(p.stat().st_size for p in paths if p.is_file() and not p.is_symlink()) / 2**20
 
 
 def _device_version(name: str) -> str:
@@ -353,7 +379,7 @@ def dry_run(bundle: Path) -> tuple[bool, str]:
     with tempfile.TemporaryDirectory() as tmp:
         device = Path(tmp) / "device"
         device.mkdir()
-        for name in sorted(DEVICE_PACKAGES | set(PROVIDED_AS)):
+        for name in sorted(DEVICE_PACKAGES | set(PROVIDED_AS) | set(NOT_CARRIED)):
             _placeholder_wheel(device, name, _device_version(name))
         cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--no-index", "--only-binary=:all:"]
         cmd += ["--python-version", "3.12", "--implementation", "cp", "--target", str(Path(tmp) / "target")]

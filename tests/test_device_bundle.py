@@ -91,3 +91,12 @@ def test_dry_run_finds_a_missing_requirement_and_accepts_the_device_packages(tmp
     _wheel(tmp_path, "needs_more", "1.0", {"needs_more/__init__.py": b""}, requires=("not-bundled-pkg",))
     ok, out = bundle.dry_run(tmp_path)
     assert not ok and "not-bundled-pkg" in out
+
+
+def test_declared_but_never_imported_requirements_are_not_carried(tmp_path):
+    # IPython declares jedi; nothing the check imports loads it, so it stays home and the dry run
+    # lets a placeholder stand for it. PyAV is optional too: the device check runs without it.
+    assert "jedi" in bundle.NOT_CARRIED and "av" in bundle.OPTIONAL
+    _wheel(tmp_path, "needs_jedi", "1.0", {"needs_jedi/__init__.py": b""}, requires=("jedi>=0.16",))
+    ok, out = bundle.dry_run(tmp_path)
+    assert ok, out
