@@ -121,9 +121,9 @@ def policy_factory(
     return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kwargs)
 
 
-def policy_for_task(spec: str, seed: int, device: str, task_id: str):
+def policy_for_task(spec: str, seed: int, device: str, obs_map: str, replan_steps: int | None, task_id: str):
     """`policy_factory` with the task last: what a Ray shard calls, inside its actor, per task row."""
-    return policy_factory(spec, task_id, seed, device)
+    return policy_factory(spec, task_id, seed, device, obs_map, replan_steps)
 
 
 def policy_id(spec: str) -> str:
@@ -294,6 +294,8 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
             cfg.policy,
             cfg.seed,
             cfg.device if cfg.device != "auto" else ("cuda" if cfg.backend == "gpu" else "cpu"),
+            cfg.obs_map,
+            cfg.replan_steps,
         ),
         dict(
             image_size=cfg.image_size,

@@ -133,3 +133,29 @@ def test_collect_on_ray_writes_one_dataset_with_distinct_seeds(local_ray, tmp_pa
     seeds = [e["episode_seed"] for e in json.loads((out / f"{BUTTONS}.json").read_text())["episodes"]]
     assert len(set(seeds)) == 4  # no seed recorded twice across the shards
     assert not list((out / ".shards" / BUTTONS).glob("seed_*.h5"))  # one consolidation absorbed them all
+
+
+def test_an_openpi_server_on_ray_gets_the_obs_map_and_replan_steps(local_ray, tmp_path):
+    """A Ray shard builds the openpi:// policy with the run's --obs-map and --replan-steps (it used
+    to fall back to the LIBERO map and all H actions)."""
+    import json
+
+    from openpi_tools import openpi_python, start_script
+
+    openpi_python()
+    log = tmp_path / "requests.jsonl"
+    server = start_script("toy_openpi_server.py", str(log), "good")
+    try:
+        port = int(server.stdout.readline())
+        cfg = _cfg(
+            tmp_path / "ray", policy=f"openpi://127.0.0.1:{port}", episodes_per_task=2,
+            max_episode_steps=4, image_size=64, obs_map="droid", replan_steps=2, ray="local", ray_shards=1,
+        )  # fmt: skip
+        results = evaluate(cfg)
+    finally:
+        server.kill()
+        server.wait()
+    requests = [json.loads(x) for x in log.read_text().splitlines()]
+    assert len(_episodes(results)) == 2
+    assert len(requests) == 2 * 2  # 4 steps at 2 actions per reply, 2 episodes
+    assert all("observation/exterior_image_1_left" in r["keys"] for r in requests)  # DROID's keys

@@ -204,6 +204,34 @@ def test_evaluator_runs_an_openpi_server(tmp_path):
     assert saved["config"]["policy_id"] == f"openpi://127.0.0.1:{port}"
 
 
+def test_evaluator_queries_its_envs_concurrently(tmp_path):
+    """One connection per env, and the N requests of a round go out together: a server that takes
+    0.5 s per reply sees the three envs' first requests within much less than 2 x 0.5 s."""
+    _, requests, _ = _evaluate_toy_server(
+        tmp_path, "slow", episodes_per_task=3, num_envs=3, max_episode_steps=2, replan_steps=1
+    )
+    first = [min(r["t"] for r in requests if r["conn"] == c) for c in {r["conn"] for r in requests}]
+    assert len(first) == 3
+    assert max(first) - min(first) < 0.4, f"first requests spread over {max(first) - min(first):.2f} s"
+
+
+def test_evaluator_speaks_openpis_droid_layout(tmp_path):
+    results, requests, _ = _evaluate_toy_server(
+        tmp_path, "good", episodes_per_task=1, num_envs=1, max_episode_steps=4, obs_map="droid"
+    )
+    assert requests and all(
+        r["keys"]
+        == {
+            "observation/exterior_image_1_left": [[224, 224, 3], "uint8"],
+            "observation/wrist_image_left": [[224, 224, 3], "uint8"],
+            "observation/joint_position": [[7], "float32"],
+            "observation/gripper_position": [[1], "float32"],
+        }
+        for r in requests
+    )
+    assert requests[0]["prompt"] == results["tasks"][BUTTONS]["per_episode"][0]["instruction"]
+
+
 def test_evaluator_reports_openpi_server_errors_per_env(tmp_path):
     results, _, _ = _evaluate_toy_server(
         tmp_path, "faulty", episodes_per_task=3, num_envs=3, max_episode_steps=8
