@@ -3,18 +3,22 @@
     python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
-        [--video K] [--record] [--shard i/k] [--resume | --overwrite]
+        [--video K] [--record] [--shard i/k] [--resume | --overwrite] [--max-error-rate 0.2]
         [--obs-map libero|droid|PATH] [--replan-steps K]      # openpi:// servers
         [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
     python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
     python -m hifvla_ms.eval compare DIR_A DIR_B [--metric success|subgoals>=K]
-    python -m hifvla_ms.eval merge DIR... --out DIR
+    python -m hifvla_ms.eval merge DIR... --out DIR [--force]
 
 A task may name a suite variant as `Task-v1:variant` (e.g. `PressButtonsInOrder-v1:no_cue`).
 Every finished episode is appended at once to DIR/episodes.jsonl (fsynced): a killed run loses only
 the episodes that were running, and `--resume` finishes it. An existing DIR needs `--resume` or
 `--overwrite`. Outputs: DIR/results.json (schema in eval/README.md), DIR/report.md, DIR/success.png,
 DIR/videos/*.mp4 (--video), DIR/rollouts/ (--record, the dataset format the viewer opens).
+
+Exit codes: 0 ok; 1 when policy or infrastructure errors ended more than --max-error-rate of the
+episodes (the errors, grouped, are printed and in report.md); 2 for bad input, including a
+--policy that cannot be built (it is built once before the run, so this fails at once).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from tqdm import tqdm
 from hifvla_ms.distributed import add_ray_flags
 from hifvla_ms.evaluation.durable import OutputExistsError, ResumeMismatchError
 from hifvla_ms.evaluation.results import (
+    ERROR_REASONS,
     ResultsError,
     compare_results,
     git_commit,
@@ -65,12 +70,17 @@ class EvalConfig:
     sweep_episodes: int = 2
     obs_map: str = "libero"  # openpi:// only: eval/openpi_<name>.toml or a path
     replan_steps: int | None = None  # openpi:// only: actions run per reply (None: all H)
+    max_error_rate: float = 0.2  # the CLI exits 1 above this share of policy/infra errors
     command: str = ""
     ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
     ray_shards: int = 2
     ray_retries: int = 1
     resume: bool = False  # skip the episode units already on record in `out`
     overwrite: bool = False  # replace an earlier evaluation in `out` (deletes only its outputs)
+
+
+class PolicyLoadError(ValueError):
+    """`--policy` names something that cannot be built (not a checkpoint, no server, no expert)."""
 
 
 def resolve_tasks(cfg: EvalConfig) -> list[tuple[str, str, dict, list[int]]]:
@@ -126,6 +136,35 @@ def policy_for_task(spec: str, seed: int, device: str, obs_map: str, replan_step
     return policy_factory(spec, task_id, seed, device, obs_map, replan_steps)
 
 
+def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str, object] | None:
+    """Build the policy of the first row with episodes to run, before anything is written, so a bad
+    `--policy` (a folder that is not a checkpoint, a server that is not there) fails at once with
+    the loader's own message (`PolicyLoadError`) instead of as a `policy_error` in every episode.
+
+    Returns (row key, policy) for that row to use (built for the same number of envs `run_task`
+    uses, so a server sees no extra connection), or None when nothing is left to run. With `--ray`
+    the policies are built inside the actors: this one is only a check and is closed at once."""
+    first = next(((key, task_id) for key, task_id, _, _ in rows if any(kk == key for kk, _ in todo)), None)
+    if first is None:
+        return None
+    key, task_id = first
+    n = 1 if cfg.ray is not None else max(1, min(cfg.num_envs, sum(kk == key for kk, _ in todo)))
+    try:
+        policy = policy_factory(cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps)(n)
+    except Exception as exc:  # any loader failure: its message is what the user needs to see
+        raise PolicyLoadError(f"--policy {cfg.policy!r} cannot be used: {type(exc).__name__}: {exc}") from exc
+    if cfg.ray is not None:
+        _close(policy)
+        return None
+    return key, policy
+
+
+def _close(policy) -> None:
+    close = getattr(policy, "close", None)
+    if callable(close):
+        close()
+
+
 def policy_id(spec: str) -> str:
     return spec if spec in ("expert", "random") or "://" in spec else f"checkpoint:{Path(spec).resolve()}"
 
@@ -176,10 +215,16 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
     rows = resolve_tasks(cfg)
     i, k = cfg.shard
     units = [(key, idx) for key, _, _, seeds in rows for idx in range(len(seeds))][i::k]
-    config, identity = run_config(cfg, rows, len(units))
-    record = open_record(out, config, identity, resume=cfg.resume, overwrite=cfg.overwrite)
     done = done_units(out) if cfg.resume else set()
     todo = [u for u in units if u not in done]
+    first = build_policy_up_front(cfg, rows, todo)  # before anything is written
+    config, identity = run_config(cfg, rows, len(units))
+    try:
+        record = open_record(out, config, identity, resume=cfg.resume, overwrite=cfg.overwrite)
+    except BaseException:
+        if first is not None:
+            _close(first[1])
+        raise
     bar = tqdm(
         total=len(units),
         initial=len(units) - len(todo),
@@ -215,10 +260,15 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             mine = [(idx, seeds[idx]) for kk, idx in todo if kk == key]
             if not mine:
                 continue
+            make_policy = policy_factory(
+                cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps
+            )
+            if first is not None and first[0] == key:  # the policy built up front, for as many envs
+                make_policy, first = (lambda n, built=first[1]: built), None
             run = run_task(
                 task_id,
                 mine,
-                policy_factory(cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps),
+                make_policy,
                 cfg.num_envs,
                 backend=cfg.backend,
                 image_size=cfg.image_size,
@@ -229,7 +279,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                 max_episode_steps=cfg.max_episode_steps,
                 on_episode=lambda res, key=key: on_episode(key, res),
             )
-            on_segment(task_segment(key, run.timings, len(run.results)))
+            on_segment(task_segment(key, run.timings, len(run.results), env=run.env_info))
             if run.video_frames:
                 clips = [run.video_frames[idx] for idx in sorted(run.video_frames)]
                 write_mp4(tile(clips), out / "videos" / f"{task_file_stem(key)}.mp4")
@@ -240,9 +290,16 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                     dict(
                         env_id=task_id,
                         env_kwargs=dict(
-                            obs_mode="rgb", control_mode="pd_ee_delta_pose", sim_backend="physx_cpu", **kwargs
+                            obs_mode=run.env_info["obs"],
+                            control_mode="pd_ee_delta_pose",
+                            sim_backend=run.env_info["sim_backend"],
+                            render_mode="rgb_array",
+                            sensor_configs=dict(
+                                width=run.env_info["image_size"], height=run.env_info["image_size"]
+                            ),
+                            **kwargs,
                         ),
-                        max_episode_steps=None,
+                        max_episode_steps=run.env_info["max_episode_steps"],
                     ),
                     name=task_file_stem(key),
                 )
@@ -368,6 +425,11 @@ def parse_args(argv: list[str]) -> EvalConfig:
     )
     parser.add_argument("--obs-map", help="openpi://: eval/openpi_<NAME>.toml or a path (default libero)")
     parser.add_argument("--replan-steps", type=int, help="openpi://: actions run per reply (default all)")
+    parser.add_argument(
+        "--max-error-rate",
+        type=float,
+        help="exit 1 when policy/infra errors end more than this share of episodes (default 0.2)",
+    )
     args = parser.parse_args(argv)
     flags = dict(
         policy=args.policy,
@@ -391,6 +453,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
         ray_retries=args.ray_retries,
         obs_map=args.obs_map,
         replan_steps=args.replan_steps,
+        max_error_rate=args.max_error_rate,
     )
     values = merge_spec_and_flags(
         parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags
@@ -474,10 +537,13 @@ def main(argv: list[str] | None = None) -> int:
             p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval merge")
             p.add_argument("dirs", type=Path, nargs="+")
             p.add_argument("--out", type=Path, required=True)
+            p.add_argument(
+                "--force", action="store_true", help="merge shards whose policy/suite/backend/commit differ"
+            )
             a = p.parse_args(argv[1:])
             from hifvla_ms.evaluation.report import plot_success, write_report
 
-            merged = merge_results(a.dirs)
+            merged = merge_results(a.dirs, force=a.force)
             a.out.mkdir(parents=True, exist_ok=True)
             (a.out / "results.json").write_text(json.dumps(merged, indent=2))
             plot_success(merged, a.out / "success.png")
@@ -487,18 +553,27 @@ def main(argv: list[str] | None = None) -> int:
             return 0
     except ResultsError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return 2
     cfg = parse_args(argv)
     try:
         results = evaluate(cfg)
-    except (OutputExistsError, ResumeMismatchError) as exc:
+    except (OutputExistsError, ResumeMismatchError, PolicyLoadError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     o = results["overall"]
     print(
         f"overall success {o['success_once']:.1%} [{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes"
     )
+    for e in o["errors"]:
+        print(f"  {e['count']} episode(s) ended as {e['reason']}: {e['detail']}")
     print(f"report: {cfg.out / 'report.md'}")
+    if o["error_rate"] > cfg.max_error_rate:
+        print(
+            f"error: {o['error_rate']:.0%} of the episodes ended in {' or '.join(ERROR_REASONS)} "
+            f"(more than --max-error-rate {cfg.max_error_rate:g}); the results are not a measure of the policy",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -80,7 +80,9 @@ def test_compare_two_runs(expert_and_random, capsys):
     # Chain progress as the paired outcome: the expert always presses the first button, random never.
     first = compare_results(root / "expert", root / "random", metric="subgoals>=1")["tasks"][BUTTONS]
     assert (first["success_a"], first["success_b"], first["only_a"]) == (1.0, 0.0, 2)
-    assert main(["compare", str(root / "expert"), str(root / "random"), "--metric", "subgoals>=0"]) == 1
+    assert (
+        main(["compare", str(root / "expert"), str(root / "random"), "--metric", "subgoals>=0"]) == 2
+    )  # bad input
     assert "'subgoals>=K' with K >= 1" in capsys.readouterr().err
 
 
@@ -197,7 +199,7 @@ def test_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--policy", "expert", "--task", f"{BUTTONS}:no_such_variant"])
     assert "no_cue" in capsys.readouterr().err
-    assert main(["compare", "/no/a", "/no/b"]) == 1
+    assert main(["compare", "/no/a", "/no/b"]) == 2
 
 
 @pytest.fixture(scope="module")
@@ -267,4 +269,8 @@ def test_record_writes_rollouts_with_predicted_foresight(tiny_checkpoint, tmp_pa
         assert g["obs/predicted_foresight/base"].shape == (t + 1, 4, 2, 4, 4)  # chunk 4, 4x4 grid at 64 px
         assert g["obs/motion/base"].shape == (t + 1, 2, 4, 4)
     assert results["tasks"][BUTTONS]["per_episode"][0]["length"] == 12
+    env_info = json.loads((rollouts / f"{BUTTONS}.json").read_text())["env_info"]
+    assert env_info["max_episode_steps"] == 12  # what really ran, not None
+    assert env_info["env_kwargs"]["sim_backend"] == "physx_cpu"
+    assert env_info["env_kwargs"]["sensor_configs"] == {"width": 64, "height": 64}
     assert (tmp_path / "rec" / "videos" / f"{BUTTONS}.mp4").stat().st_size > 1000

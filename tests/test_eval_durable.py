@@ -126,7 +126,7 @@ def test_cli_rejects_resume_with_overwrite_and_report_without_record(tmp_path, c
     with pytest.raises(SystemExit) as exc:
         main([*FLAGS, "--out", str(tmp_path / "x"), "--resume", "--overwrite"])
     assert exc.value.code == 2 and "contradict" in capsys.readouterr().err
-    assert main(["report", str(tmp_path / "nothing")]) == 1
+    assert main(["report", str(tmp_path / "nothing")]) == 2  # bad input: not an evaluation folder
     assert "output folder" in capsys.readouterr().err
 
 

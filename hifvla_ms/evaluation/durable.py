@@ -5,7 +5,8 @@ Layout of an evaluation folder `DIR` (`--out`):
   episode units run and what they do), written before the first episode.
 - `episodes.jsonl`: one line per finished episode, `{"task": <row key>, **EpisodeResult}`.
 - `segments.jsonl`: one line per finished task run (`kind: "task"`: policy-call latencies, motion
-  time, env steps and wall time of one batched env on one node), per finished `evaluate` call
+  time, env steps and wall time of one batched env on one node, and `env`: the backend, obs,
+  cameras, image size and horizon it really had), per finished `evaluate` call
   (`kind: "session"`: its wall time, episodes and env steps) and per retried Ray shard
   (`kind: "retry"`, with the error).
 - `results.json`, `report.md`, `success.png`, `timings.json`: derived, rebuilt by `write_outputs`
@@ -196,12 +197,14 @@ def done_units(out: Path) -> set[tuple[str, int]]:
     return {u for u, ep in episodes_on_record(out).items() if ep["reason"] != INFRA_ERROR}
 
 
-def task_segment(task: str, timings, episodes: int, node: str | None = None) -> dict:
-    """The `segments.jsonl` line of one finished task run (`timings`: a runner `TaskTimings`)."""
+def task_segment(task: str, timings, episodes: int, node: str | None = None, env: dict | None = None) -> dict:
+    """The `segments.jsonl` line of one finished task run (`timings`: a runner `TaskTimings`; `env`:
+    what its env really was, `TaskRun.env_info`, for the provenance in `results.json`)."""
     return dict(
         kind="task",
         task=task,
         node=node or platform.node(),
+        env=env or {},
         episodes=episodes,
         env_steps=timings.env_steps,
         wall_s=round(timings.wall_s, 4),
@@ -220,6 +223,32 @@ def _union_length(spans: list[tuple[float, float]]) -> float:
             total += b - max(a, end)
             end = b
     return total
+
+
+def _with_env_provenance(config: dict, tasks: dict, task_segs: list[dict]) -> dict:
+    """`config` with what the envs really were (from the task segments' `env`): `backend` used
+    (`backend_requested` keeps the flag), `image_size` (rgb envs only), `cameras`, `obs`, `horizon`;
+    each task gets its own `horizon`. A value every task shares is given once, else per task."""
+    envs = {s["task"]: s["env"] for s in task_segs if s.get("env")}  # the latest run of each row
+    for key, env in envs.items():
+        if key in tasks:
+            tasks[key]["horizon"] = env["max_episode_steps"]
+
+    def used(name: str, default=None):
+        values = {json.dumps(env[name], sort_keys=True) for env in envs.values()}
+        if not values:
+            return default
+        return next(iter(envs.values()))[name] if len(values) == 1 else {k: e[name] for k, e in envs.items()}
+
+    return {
+        **config,
+        "backend": used("backend", config.get("backend")),
+        "backend_requested": config.get("backend"),
+        "image_size": used("image_size", config.get("image_size")),
+        "cameras": used("cameras"),
+        "obs": used("obs"),
+        "horizon": used("max_episode_steps"),
+    }
 
 
 def build_results(out: Path) -> dict:
@@ -256,6 +285,7 @@ def build_results(out: Path) -> dict:
         node["episodes_per_min"] = (
             round(node["episodes"] / node["wall_s"] * 60, 3) if node["wall_s"] else None
         )
+    config = _with_env_provenance(config, tasks, task_segs)
     results = dict(
         schema_version=SCHEMA_VERSION,
         config=config,

@@ -97,7 +97,13 @@ class ShardRunner:
                         on_episode=lambda res, key=row.key: out.put(("episode", key, res.to_dict())),
                         **self.run_kwargs,
                     )
-                    out.put(("segment", row.key, task_segment(row.key, run.timings, len(run.results))))
+                    out.put(
+                        (
+                            "segment",
+                            row.key,
+                            task_segment(row.key, run.timings, len(run.results), env=run.env_info),
+                        )
+                    )
             except BaseException as exc:  # re-raised in the generator, where Ray reports it
                 out.put(exc)
             finally:

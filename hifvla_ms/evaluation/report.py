@@ -60,7 +60,8 @@ def write_report(results: dict, out_dir: Path) -> Path:
         "",
         f"`{cfg.get('command', '')}`",
         "",
-        f"commit `{cfg.get('git_commit')}`, backend {cfg.get('backend')}, {cfg.get('num_envs')} envs",
+        f"commit `{cfg.get('git_commit')}`, backend {cfg.get('backend')}, {cfg.get('num_envs')} envs, "
+        f"image size {cfg.get('image_size')}, cameras {cfg.get('cameras')}, horizon {cfg.get('horizon')}",
         "",
     ]
     if results.get("incomplete"):
@@ -81,18 +82,16 @@ def write_report(results: dict, out_dir: Path) -> Path:
             f"| {task} | {t['episodes']} | {_pct(t['success_once'])} | [{_pct(t['ci95'][0])}, {_pct(t['ci95'][1])}] "
             f"| {_pct(t['success_at_end'])} | {t['mean_subgoals']:.2f} | {chain} | {t['mean_length']:.1f} |"
         )
-    lines += ["", "## Failures", "", "| task | reason | count |", "|---|---|---|"]
+    lines += ["", "## Failures", "", "| task | reason | count | detail |", "|---|---|---|---|"]
     for task, t in results["tasks"].items():
+        grouped = {}  # policy/infra errors: one row per distinct message
+        for e in t.get("errors", []):
+            grouped.setdefault(e["reason"], []).append(e)
         for reason, count in t["failures"].items():
-            lines.append(f"| {task} | {reason} | {count} |")
-    errors: dict[str, int] = {}  # what a policy (or its server) said, so a report shows why
-    for t in results["tasks"].values():
-        for ep in t.get("per_episode", []):
-            if ep["reason"] == "policy_error":
-                errors[ep["detail"]] = errors.get(ep["detail"], 0) + 1
-    if errors:
-        lines += ["", "Policy errors (episodes: detail):", ""]
-        lines += [f"- {count}: `{' '.join(d.split())[-400:]}`" for d, count in errors.items()]
+            for e in grouped.get(reason, [dict(count=count, detail="")]):
+                # one line, the tail of a long traceback (where the error is), pipes escaped
+                detail = " ".join(e["detail"].split())[-400:].replace("|", "\\|")
+                lines.append(f"| {task} | {reason} | {e['count']} | {detail} |")
     lat, thr = results["latency"], results["throughput"]
     lines += [
         "",

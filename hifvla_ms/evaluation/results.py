@@ -19,6 +19,11 @@ from hifvla_ms.evaluation.stats import (
 )
 
 SCHEMA_VERSION = 1
+# Episode reasons that are the harness's or the policy's fault, not the task's outcome: counted
+# by `error_rate`, and the eval CLI exits 1 when their share exceeds --max-error-rate.
+ERROR_REASONS = ("policy_error", "infra_error")
+# `config` fields that must agree for `merge` to pool shards (else it refuses, unless --force).
+MERGE_KEYS = ("policy_id", "suite", "backend", "git_commit", "image_size")
 
 
 class ResultsError(ValueError):
@@ -36,6 +41,7 @@ def summarize(episodes: list[dict], num_subgoals: int | None = None) -> dict:
     succ = sum(bool(e["success_once"]) for e in episodes)
     lo, hi = wilson_interval(succ, n)
     failures = Counter(e["reason"] for e in episodes if e["reason"] != "success")
+    errors = Counter((e["reason"], e.get("detail", "")) for e in episodes if e["reason"] in ERROR_REASONS)
     return dict(
         episodes=n,
         success_once=round(succ / n, 6) if n else 0.0,
@@ -46,6 +52,10 @@ def summarize(episodes: list[dict], num_subgoals: int | None = None) -> dict:
         chain_rates=[round(r, 6) for r in chain_rates([e["num_subgoals"] for e in episodes], k)],
         mean_length=round(float(np.mean([e["length"] for e in episodes])), 4) if n else 0.0,
         failures=dict(sorted(failures.items())),
+        error_rate=round(sum(errors.values()) / n, 6) if n else 0.0,
+        errors=[
+            dict(reason=r, detail=d, count=c) for (r, d), c in sorted(errors.items(), key=lambda x: -x[1])
+        ],
     )
 
 
@@ -71,18 +81,30 @@ def versions() -> dict:
     return out
 
 
-def git_commit() -> str | None:
+def git_commit(root: Path | None = None) -> str | None:
+    """The commit of the hifvla_ms code that ran, only where the package is a git checkout (an
+    editable install); None for an installed wheel (its version is in `versions()`), never the
+    commit of whatever repository happens to surround site-packages. `root`: the folder holding
+    the `hifvla_ms` package (default: this one's)."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists() or not (root / "pyproject.toml").exists():
+        return None
     try:
         res = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).resolve().parent,
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=root
         )
         return res.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def mismatched_config(docs: list[dict]) -> dict[str, list]:
+    """The `MERGE_KEYS` on which results documents disagree, with each document's value."""
+    return {
+        key: [d["config"].get(key) for d in docs]
+        for key in MERGE_KEYS
+        if len({json.dumps(d["config"].get(key), sort_keys=True) for d in docs}) > 1
+    }
 
 
 def latency_section(policy_call_s: list[float], motion_s: float, motion_calls: int, warmup: int) -> dict:
@@ -110,9 +132,21 @@ def load_results(run_dir: Path) -> dict:
     return doc
 
 
-def merge_results(run_dirs: list[Path]) -> dict:
-    """Combine shard outputs into one results document (figures recomputed from the episodes)."""
+def merge_results(run_dirs: list[Path], force: bool = False) -> dict:
+    """Combine shard outputs into one results document (figures recomputed from the episodes).
+
+    Shards of different runs (policy, suite, backend, commit or image size: `MERGE_KEYS`) are
+    refused unless `force`; then the merged config lists every value under `mismatched`."""
     docs = [load_results(d) for d in run_dirs]
+    mismatched = mismatched_config(docs)
+    if mismatched and not force:
+        detail = "; ".join(
+            f"{key} differs ({', '.join(f'{d}: {v!r}' for d, v in zip(run_dirs, values, strict=True))})"
+            for key, values in mismatched.items()
+        )
+        raise ResultsError(
+            f"refusing to merge results of different runs: {detail} (pass --force to merge anyway)"
+        )
     per_task: dict[str, dict[int, dict]] = {}
     for doc in docs:
         for task, t in doc["tasks"].items():
@@ -132,6 +166,8 @@ def merge_results(run_dirs: list[Path]) -> dict:
     wall = sum(d["throughput"]["wall_s"] for d in docs)
     n_eps = sum(len(v) for v in per_task.values())
     config = {**docs[0]["config"], "merged_from": [str(d) for d in run_dirs], "shard": None}
+    if mismatched:
+        config["mismatched"] = mismatched
     return dict(
         schema_version=SCHEMA_VERSION,
         config=config,

@@ -46,7 +46,9 @@ class EpisodeResult:
     instruction: str = ""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The `per_episode` entry; `success` repeats `success_once` for consumers that expect it
+        (vla-eval's `metrics.success`)."""
+        return {**asdict(self), "success": self.success_once}
 
 
 @dataclass
@@ -65,6 +67,9 @@ class TaskRun:
     video_frames: dict[int, list[np.ndarray]]  # seed_index -> annotated frames
     records: list[EpisodeRecord]
     motion_source: str = "mpeg4"  # the policy's (`requirements.motion_source`), for recorded motion
+    # what the env really was (provenance): backend, sim_backend, obs, cameras, image_size,
+    # max_episode_steps; empty when no env was built (the policy could not be made)
+    env_info: dict = field(default_factory=dict)
 
 
 def _fail_reason_name(code: int) -> str:
@@ -121,6 +126,14 @@ def run_task(
         privileged=req.privileged,  # only scripted experts read it: skip the read-out for the rest
         max_episode_steps=max_episode_steps,
         **(env_kwargs or {}),
+    )
+    env_info = dict(
+        backend=env.backend,
+        sim_backend="physx_cuda" if env.backend == "gpu" else "physx_cpu",
+        obs="rgb" if need_rgb else "state",
+        cameras=list(env.cameras) if need_rgb else [],
+        image_size=image_size or req.image_size,
+        max_episode_steps=env.max_episode_steps,
     )
     history = HistorySupplier(req, n)
     timings = TaskTimings()
@@ -275,6 +288,7 @@ def run_task(
         video_frames=frames,
         records=records,
         motion_source=req.motion_source,
+        env_info=env_info,
     )
 
 
