@@ -80,9 +80,7 @@ def test_compare_two_runs(expert_and_random, capsys):
     # Chain progress as the paired outcome: the expert always presses the first button, random never.
     first = compare_results(root / "expert", root / "random", metric="subgoals>=1")["tasks"][BUTTONS]
     assert (first["success_a"], first["success_b"], first["only_a"]) == (1.0, 0.0, 2)
-    assert (
-        main(["compare", str(root / "expert"), str(root / "random"), "--metric", "subgoals>=0"]) == 2
-    )  # bad input
+    assert main(["compare", str(root / "expert"), str(root / "random"), "--metric", "subgoals>=0"]) == 2
     assert "'subgoals>=K' with K >= 1" in capsys.readouterr().err
 
 

@@ -76,7 +76,8 @@ def test_results_record_what_really_ran(broken_run):
     results = json.loads((out / "results.json").read_text())
     cfg = results["config"]
     assert (cfg["backend_requested"], cfg["backend"]) == ("auto", "cpu")  # no GPU here
-    assert (cfg["image_size"], cfg["cameras"], cfg["horizon"]) == (32, ["base"], 160)
+    # the expert reads state: no cameras, no image size, whatever --image-size said
+    assert (cfg["obs"], cfg["image_size"], cfg["cameras"], cfg["horizon"]) == ("state", None, [], 160)
     assert results["tasks"][BUTTONS]["horizon"] == 160
     eps = results["tasks"][BUTTONS]["per_episode"]
     assert [e["success"] for e in eps] == [e["success_once"] for e in eps] == [True, False]

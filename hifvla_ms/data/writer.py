@@ -36,6 +36,7 @@ import h5py
 import numpy as np
 
 from hifvla_ms.data.episode import EpisodeRecord
+from hifvla_ms.durable import durable_replace, fsync_path
 from hifvla_ms.envs.registry import replayable_env_id
 
 FORMAT_NAME = "hifvla-ms"
@@ -55,21 +56,6 @@ def _fault_point(name: str) -> None:
 
 
 RGB_COMPRESSION = dict(compression="gzip", compression_opts=4)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _durable_replace(tmp: Path, final: Path) -> None:
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
-    _fsync_dir(final.parent)
 
 
 def write_traj_group(group: h5py.Group, ep: EpisodeRecord) -> None:
@@ -143,7 +129,7 @@ class DatasetWriter:
             write_traj_group(f.create_group("traj_0"), ep)
             f.attrs["episode_json"] = json.dumps(episode_json(ep, 0))
             f.attrs["attempt"] = attempt
-        _durable_replace(tmp, final)
+        durable_replace(tmp, final)
         return final
 
     def log_attempt(
@@ -208,7 +194,7 @@ class DatasetWriter:
             fh.write(line + "\n")
             fh.flush()
             os.fsync(fh.fileno())
-        _fsync_dir(qdir)
+        fsync_path(qdir)
         return dest
 
     def quarantined(self) -> list[dict]:
@@ -228,9 +214,9 @@ class DatasetWriter:
             return False
         for tmp, final in pairs:
             if (self.out_dir / tmp).exists():
-                _durable_replace(self.out_dir / tmp, self.out_dir / final)
+                durable_replace(self.out_dir / tmp, self.out_dir / final)
         journal.unlink()
-        _fsync_dir(self.shard_dir)
+        fsync_path(self.shard_dir)
         return True
 
     def consolidate(self) -> int:
@@ -275,8 +261,7 @@ class DatasetWriter:
         tmp_json = self.json_path.with_suffix(".json.tmp")
         tmp_json.write_text(json.dumps(doc, indent=1))
         for tmp in (tmp_h5, tmp_json):
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
+            fsync_path(tmp)
         _fault_point("before_commit")
         journal = self.shard_dir / COMMIT_FILE
         renames = [
@@ -288,12 +273,12 @@ class DatasetWriter:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(journal.with_suffix(".tmp"), journal)
-        _fsync_dir(self.shard_dir)
-        _durable_replace(tmp_h5, self.h5_path)
+        fsync_path(self.shard_dir)
+        durable_replace(tmp_h5, self.h5_path)
         _fault_point("between_renames")
-        _durable_replace(tmp_json, self.json_path)
+        durable_replace(tmp_json, self.json_path)
         journal.unlink()
-        _fsync_dir(self.shard_dir)
+        fsync_path(self.shard_dir)
         for _, path in shards:
             path.unlink(missing_ok=True)
         return len(episodes)

@@ -34,7 +34,7 @@ import shutil
 import time
 from pathlib import Path
 
-from hifvla_ms.data.writer import _durable_replace as durable_replace  # fsync, rename, fsync the dir
+from hifvla_ms.durable import durable_replace  # fsync, rename, fsync the dir
 from hifvla_ms.evaluation.results import SCHEMA_VERSION, ResultsError, aggregate, latency_section
 
 RUN_FILE = "run.json"

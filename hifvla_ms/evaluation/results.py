@@ -156,6 +156,10 @@ def merge_results(run_dirs: list[Path], force: bool = False) -> dict:
                     raise ResultsError(f"{task} seed index {ep['seed_index']} appears in two shards")
                 seen[ep["seed_index"]] = ep
     tasks, overall = aggregate({t: list(v.values()) for t, v in per_task.items()})
+    for doc in docs:  # provenance the episodes do not carry
+        for task, t in doc["tasks"].items():
+            if "horizon" in t:
+                tasks[task].setdefault("horizon", t["horizon"])
     samples = [s for d in run_dirs for s in _timing_samples(Path(d))]
     motion = [
         json.loads((Path(d) / "timings.json").read_text())

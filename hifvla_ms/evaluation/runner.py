@@ -132,7 +132,7 @@ def run_task(
         sim_backend="physx_cuda" if env.backend == "gpu" else "physx_cpu",
         obs="rgb" if need_rgb else "state",
         cameras=list(env.cameras) if need_rgb else [],
-        image_size=image_size or req.image_size,
+        image_size=(image_size or req.image_size) if need_rgb else None,
         max_episode_steps=env.max_episode_steps,
     )
     history = HistorySupplier(req, n)

@@ -29,6 +29,7 @@ from safetensors.torch import load_file, save_file
 from tensordict import TensorDict, TensorDictBase
 
 from hifvla_ms.data.state import STATE_KEYS
+from hifvla_ms.durable import fsync_path
 from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
 from hifvla_ms.policies.models import HifConfig, HifPolicyModel, NormStats, PolicyConfig, tokenize
 
@@ -80,14 +81,6 @@ def save_checkpoint(
     return path
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_run_checkpoint(root: str | Path, step: int, model: HifPolicyModel, **kwargs) -> Path:
     """Write `root/<step>/` whole (see the module docstring), then point `root/last` at it.
 
@@ -108,14 +101,14 @@ def save_run_checkpoint(root: str | Path, step: int, model: HifPolicyModel, **kw
         extra_files(tmp)
     save_checkpoint(tmp, model, **kwargs)
     for f in tmp.iterdir():
-        _fsync(f)
-    _fsync(tmp)
+        fsync_path(f)
+    fsync_path(tmp)
     os.replace(tmp, final)
     link = root / f".{LAST}.tmp"
     link.unlink(missing_ok=True)
     os.symlink(final.name, link)
     os.replace(link, root / LAST)  # the switch: atomic on POSIX
-    _fsync(root)
+    fsync_path(root)
     return final
 
 
