@@ -3,7 +3,7 @@
     python -m hifvla_ms.collect --task PressButtonsInOrder-v1[,CoverAndStack-v1,...] | --recipe default
         --num-episodes N --num-envs K --backend auto|cpu|gpu --obs rgb|state --cameras base,hand
         --image-size 256 --motion mpeg4|h264|blockmatch|none --seed S --out DIR
-        [--resume] [--keep-failed] [--policy expert|random] [--ray [ADDRESS] --ray-shards K]
+        [--resume] [--keep-failed] [--policy expert|random] [--exact-reset] [--ray [ADDRESS] --ray-shards K]
 
 A TorchRL `Collector` drives the batched env (`hifvla_ms.envs.make_env`) with the policy as a
 TensorDict module; finished episodes are written durably one by one (see `hifvla_ms.data.writer`)
@@ -57,6 +57,7 @@ class CollectConfig:
     policy: str = "expert"
     expert_noise: float = 0.0
     max_attempts_factor: int = 3
+    exact_reset: bool = False  # a seed's episode independent of what its worker ran before (CPU)
     frames_per_env_per_batch: int = 16
     ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
     ray_shards: int = 2
@@ -163,6 +164,7 @@ def open_task_env(cfg: CollectConfig, task_key: str, schedule: SeedSchedule | No
         control_mode=CONTROL_MODE,
         seed=cfg.seed,
         record_env_states=True,
+        exact_reset=cfg.exact_reset,
         **task_kwargs,
     )
     if schedule is not None:
@@ -410,6 +412,12 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
     parser.add_argument("--keep-failed", action="store_true", default=None)
     parser.add_argument("--policy", choices=("expert", "random"))
     parser.add_argument("--expert-noise", type=float)
+    parser.add_argument(
+        "--exact-reset",
+        action="store_true",
+        default=None,
+        help="rebuild the PhysX scene per episode (CPU): same seed, same episode whatever ran before",
+    )
     add_ray_flags(parser, "collect")
     args = parser.parse_args(argv)
     if not args.recipe and not args.task:
@@ -431,6 +439,7 @@ def parse_args(argv: list[str] | None = None) -> CollectConfig:
         ray=args.ray,
         ray_shards=args.ray_shards,
         ray_retries=args.ray_retries,
+        exact_reset=args.exact_reset,
     )
     values = merge_spec_and_flags(
         parser, "collectors", args.recipe, "collect", set(CollectConfig.__dataclass_fields__), flags

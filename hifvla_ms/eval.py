@@ -3,7 +3,7 @@
     python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
-        [--video K] [--record] [--shard i/k] [--resume | --overwrite] [--max-error-rate 0.2]
+        [--video K] [--record] [--shard i/k] [--resume | --overwrite] [--max-error-rate 0.2] [--exact-reset]
         [--obs-map libero|droid|PATH] [--replan-steps K]      # openpi:// servers
         [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
     python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
@@ -71,6 +71,7 @@ class EvalConfig:
     obs_map: str = "libero"  # openpi:// only: eval/openpi_<name>.toml or a path
     replan_steps: int | None = None  # openpi:// only: actions run per reply (None: all H)
     max_error_rate: float = 0.2  # the CLI exits 1 above this share of policy/infra errors
+    exact_reset: bool = False  # rebuild the scene per episode (CPU): results independent of num_envs
     command: str = ""
     ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
     ray_shards: int = 2
@@ -187,13 +188,17 @@ def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
         shard=f"{i}/{k}" if k > 1 else None,
         image_size=cfg.image_size,
         max_episode_steps=cfg.max_episode_steps,
+        exact_reset=cfg.exact_reset,
         warmup_calls=cfg.warmup_calls,
         units=units,
         ray=dict(address=cfg.ray, shards=cfg.ray_shards, retries=cfg.ray_retries) if cfg.ray else None,
         versions=versions(),
         git_commit=git_commit(),
     )
-    return config, {key: config[key] for key in IDENTITY_KEYS}
+    identity = {key: config[key] for key in IDENTITY_KEYS}
+    if cfg.exact_reset:  # changes the trajectories; only when on, so older records still resume
+        identity["exact_reset"] = True
+    return config, identity
 
 
 def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
@@ -278,6 +283,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                 warmup_calls=cfg.warmup_calls,
                 max_episode_steps=cfg.max_episode_steps,
                 on_episode=lambda res, key=key: on_episode(key, res),
+                exact_reset=cfg.exact_reset,
             )
             on_segment(task_segment(key, run.timings, len(run.results), env=run.env_info))
             if run.video_frames:
@@ -358,6 +364,7 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
             image_size=cfg.image_size,
             warmup_calls=cfg.warmup_calls,
             max_episode_steps=cfg.max_episode_steps,
+            exact_reset=cfg.exact_reset,
         ),
         on_episode,
         on_segment,
@@ -430,8 +437,15 @@ def parse_args(argv: list[str]) -> EvalConfig:
         type=float,
         help="exit 1 when policy/infra errors end more than this share of episodes (default 0.2)",
     )
+    parser.add_argument(
+        "--exact-reset",
+        action="store_true",
+        default=None,
+        help="rebuild the PhysX scene per episode (CPU): a seed's result independent of --num-envs and order",
+    )
     args = parser.parse_args(argv)
     flags = dict(
+        exact_reset=args.exact_reset,
         policy=args.policy,
         tasks=args.task.split(",") if args.task else None,
         suite=args.suite,

@@ -208,6 +208,7 @@ def make_env(
     record_env_states: bool = False,
     privileged: bool = True,
     info_keys: tuple[str, ...] | list[str] | None = None,
+    exact_reset: bool = False,
     **env_kwargs: Any,
 ) -> ManiSkillEnv:
     """Make `num_envs` parallel envs of `task_id` as a TorchRL env with `batch_size=[num_envs]`.
@@ -216,7 +217,9 @@ def make_env(
     every step, for datasets that replay exactly. Extra keyword arguments go to the ManiSkill task
     (e.g. `cue="none"` for PressButtonsInOrder-v1). `privileged=False` leaves out `privileged/...`
     (only scripted experts read it) and `info_keys` keeps only those `info/...` keys (None: all):
-    both make a step cheaper on the CPU workers.
+    both make a step cheaper on the CPU workers. `exact_reset=True` (CPU backend) makes a seed's
+    episode identical whatever the worker ran before, at a cost per reset
+    (`hifvla_ms.envs.sim.EXACT_RESET` says why it is needed; `benchmarks/exact_reset.py` measures it).
     """
     from hifvla_ms.envs.registry import check_task_id
 
@@ -239,6 +242,7 @@ def make_env(
         record_env_states=record_env_states,
         privileged=privileged,
         info_keys=None if info_keys is None else tuple(info_keys),
+        exact_reset=exact_reset,
         env_kwargs=dict(env_kwargs),
     )
     sim = ManiSkillSim(cfg) if chosen == "gpu" else CpuWorkerPool(cfg, num_envs)

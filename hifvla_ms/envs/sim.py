@@ -49,7 +49,25 @@ class SimConfig:
     # policies do not; `info_keys=None` reads every per-env info key.
     privileged: bool = True
     info_keys: tuple[str, ...] | None = None
+    # Exact per-seed reproducibility (see `EXACT_RESET`): PhysX enhanced determinism, and the scene
+    # rebuilt at every reset so no solver/contact state of an earlier episode survives.
+    exact_reset: bool = False
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+EXACT_RESET = """\
+Why a seed's trajectory can depend on what ran before: ManiSkill's `reset(seed)` re-poses the
+actors and the robot in the existing PhysX scene, so whatever PhysX keeps between steps survives
+it (contact pairs and their cached friction/warm-start data, broad-phase pair order, articulation
+solver caches). The initial state is the same, but the expert's actions then drift (measured by
+`benchmarks/exact_reset.py`: up to 2.6e-3 for PressButtonsInOrder-v1 seed 7 after seeds 3 and 4).
+`exact_reset=True` rebuilds the scene at every reset (ManiSkill's `reconfigure=True`, a new PhysX
+scene) and turns on PhysX's enhanced determinism (`scene_config.enable_enhanced_determinism`);
+with both the difference is exactly 0 (tests/test_determinism.py). Which of the two alone would
+suffice was not measured. Cost: a reset takes ~0.47 s instead of ~7 ms (state obs, 2-core CPU).
+CPU backend only: on the GPU all sub-envs share one scene, and ManiSkill documents GPU determinism
+only for the same N and the same whole-scene state; that residual remains.
+"""
 
 
 def build_maniskill_env(cfg: SimConfig):
@@ -79,6 +97,17 @@ def build_maniskill_env(cfg: SimConfig):
         kwargs["control_mode"] = cfg.control_mode
     if cfg.max_episode_steps is not None:
         kwargs["max_episode_steps"] = cfg.max_episode_steps
+    if cfg.exact_reset:
+        if cfg.sim_backend != "physx_cpu":
+            raise ValueError(
+                "exact_reset needs the CPU backend (physx_cpu); see hifvla_ms.envs.sim.EXACT_RESET"
+            )
+        sim_config = dict(kwargs.pop("sim_config", {}))
+        sim_config["scene_config"] = {
+            **sim_config.get("scene_config", {}),
+            "enable_enhanced_determinism": True,
+        }
+        kwargs["sim_config"] = sim_config
     return gym.make(cfg.task_id, **kwargs)
 
 
@@ -150,7 +179,7 @@ class ManiSkillSim:
             # the CPU workers report their last observation, and so do we.
             return {k: v.clone() for k, v in self._last.items() if k not in STEP_ONLY_KEYS}
         self.seeds[env_idx] = np.asarray(seeds, dtype=np.int64)
-        options = {}
+        options: dict[str, Any] = {"reconfigure": True} if self.cfg.exact_reset else {}
         if len(env_idx) < self.num_envs:
             # ManiSkill rebuilds every env's episode RNG from the full seed list; only env_idx are re-initialised.
             options["env_idx"] = torch.as_tensor(env_idx, device=self.device)

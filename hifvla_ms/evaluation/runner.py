@@ -92,6 +92,7 @@ def run_task(
     warmup_calls: int = 3,
     max_episode_steps: int | None = None,
     on_episode: Callable[[EpisodeResult], None] | None = None,
+    exact_reset: bool = False,
 ) -> TaskRun:
     """Evaluate `units` [(seed_index, seed)] of `task_id` with a policy built by `make_policy(n)`."""
     from hifvla_ms.envs import make_env
@@ -125,6 +126,7 @@ def run_task(
         record_env_states=record,
         privileged=req.privileged,  # only scripted experts read it: skip the read-out for the rest
         max_episode_steps=max_episode_steps,
+        exact_reset=exact_reset,
         **(env_kwargs or {}),
     )
     env_info = dict(
