@@ -179,7 +179,7 @@ def run_shards(
         drivers = [partial(drive, i, a, rows) for i, (a, rows) in enumerate(zip(actors, shards, strict=True))]
         for kind, key, doc in merge_streams(drivers):
             if kind == "episode":
-                on_episode(key, EpisodeResult(**doc))
+                on_episode(key, EpisodeResult.from_dict(doc))
             else:
                 on_segment(doc)
     finally:

@@ -50,6 +50,11 @@ class EpisodeResult:
         (vla-eval's `metrics.success`)."""
         return {**asdict(self), "success": self.success_once}
 
+    @classmethod
+    def from_dict(cls, doc: dict) -> EpisodeResult:
+        """The inverse of `to_dict` (the derived `success` is dropped)."""
+        return cls(**{k: v for k, v in doc.items() if k != "success"})
+
 
 @dataclass
 class TaskTimings:
