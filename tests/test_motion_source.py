@@ -59,6 +59,22 @@ def test_checkpoint_stores_the_source_and_evaluation_uses_it(datasets, tmp_path)
     supplier.update(td)
     assert supplier._streams["base"].name == "blockmatch"
 
+    # Over the websocket: the served checkpoint's source reaches a remote client's history.
+    from hifvla_ms.evaluation.server import PolicyServer
+    from hifvla_ms.policies.client import RemotePolicy
+    from hifvla_ms.policies.registry import policy_builder
+
+    server = PolicyServer(policy_builder(str(ckpt)), port=0).start()
+    try:
+        remote = RemotePolicy(f"ws://127.0.0.1:{server.port}", 1)
+        try:
+            assert remote.requirements.motion_source == "blockmatch"
+            assert remote.metadata["requirements"]["motion_source"] == "blockmatch"
+        finally:
+            remote.close()
+    finally:
+        server.stop()
+
 
 def test_resuming_on_data_of_another_source_stops_unless_allowed(datasets, tmp_path, capsys):
     run = tmp_path / "run"
