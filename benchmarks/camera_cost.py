@@ -24,7 +24,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import hifvla_ms.collect as collect_mod
+import hifvla_ms.collection.pipeline as collect_mod
 from hifvla_ms.evaluation.runner import run_task
 from hifvla_ms.policies import ExpertPolicy
 
@@ -82,7 +82,7 @@ def collect_steps_per_s(task: str, episodes: int, num_envs: int, image_size: int
     with tempfile.TemporaryDirectory() as tmp:
         cfg = collect_mod.CollectConfig(
             tasks=[task],
-            num_episodes=episodes,
+            episodes_per_task=episodes,
             num_envs=num_envs,
             backend="cpu",
             cameras=["base"],

@@ -14,14 +14,14 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from hifvla_ms.collect import CollectConfig, collect
+from hifvla_ms.collection import CollectConfig, collect
 
 
 def run(task: str, n: int, motion: str, episodes: int, image_size: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = CollectConfig(
             tasks=[task],
-            num_episodes=episodes,
+            episodes_per_task=episodes,
             num_envs=n,
             backend="cpu",
             image_size=image_size,

@@ -5,7 +5,7 @@ plus the camera panel) for each step of the shown episodes, and the one-off cost
 grid (replaying every episode's recorded states into poses). A step update well under 50 ms keeps
 playback at the 20 Hz control rate. Needs a dataset with at least 16 episodes of one task, e.g.
 
-    python -m hifvla_ms.collect --task PressButtonsInOrder-v1 --num-episodes 20 --num-envs 2 --image-size 128 --cameras base --out /tmp/pb20
+    python -m hifvla_ms.collect --task PressButtonsInOrder-v1 --episodes-per-task 20 --num-envs 2 --image-size 128 --cameras base --out /tmp/pb20
     .venv/bin/python benchmarks/viewer_grid.py /tmp/pb20
 """
 

@@ -19,7 +19,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from hifvla_ms.collect import CollectConfig, collect, format_summary
+from hifvla_ms.collection import CollectConfig, collect, format_summary
 from hifvla_ms.data import validate_dataset
 from hifvla_ms.eval import EvalConfig, evaluate
 from hifvla_ms.specs import load_spec
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cfg = CollectConfig(**{**recipe, "out": data_dir})
     if args.episodes:
-        cfg.num_episodes = args.episodes
+        cfg.episodes_per_task = args.episodes
     summary = collect(cfg)
     print(format_summary(summary))
     problems, _ = validate_dataset(data_dir)

@@ -10,7 +10,10 @@ import argparse
 import queue
 import threading
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
+
+from hifvla_ms.flags import flag
 
 INSTALL_HINT = "--ray needs Ray, an optional extra: pip install 'hifvla-ms[ray]' (or pip install ray)"
 
@@ -48,6 +51,30 @@ def shard_resources(backend: str, num_envs: int) -> dict:
     if shard_backend(backend) == "gpu":
         return dict(num_gpus=1, num_cpus=1)
     return dict(num_cpus=num_envs)
+
+
+@dataclass
+class RayOptions:
+    """The Ray flags that collect and eval share: a base class of their config dataclasses."""
+
+    ray: str | None = flag(
+        None,
+        help="run on Ray shards: alone, a local Ray instance (ray.init()); or auto | ray://HOST:10001",
+        nargs="?",
+        const="local",
+        metavar="ADDRESS",
+        show=lambda _: "in-process, no Ray",
+    )
+    ray_shards: int = flag(2, help="number of Ray shards, each --num-envs envs")
+    ray_retries: int = flag(1, help="tries of a failed Ray shard after its first")
+
+    def check_ray(self) -> None:
+        """ValueError for impossible shard counts; `RayUnavailableError` (how to install) without Ray."""
+        if self.ray is None:
+            return
+        if self.ray_shards < 1 or self.ray_retries < 0:
+            raise ValueError("--ray-shards must be >= 1 and --ray-retries >= 0")
+        require_ray()
 
 
 def add_ray_flags(parser: argparse.ArgumentParser, what: str) -> None:

@@ -104,8 +104,11 @@ def flag_names(spec: FlagSpec, field_name: str) -> list[str]:
 
 
 def flag_fields(cls: type) -> list[tuple[dataclasses.Field, FlagSpec]]:
-    """The fields of config dataclass `cls` that are flags, in declaration order."""
-    return [(f, f.metadata[FLAG]) for f in dataclasses.fields(cls) if FLAG in f.metadata]
+    """The fields of config dataclass `cls` that are flags: its own in declaration order, then the
+    ones it inherits (shared option groups such as `RayOptions` come last in `--help`)."""
+    own = set(cls.__dict__.get("__annotations__", {}))
+    flags = [(f, f.metadata[FLAG]) for f in dataclasses.fields(cls) if FLAG in f.metadata]
+    return [x for x in flags if x[0].name in own] + [x for x in flags if x[0].name not in own]
 
 
 def add_flags(parser: argparse.ArgumentParser, cls: type, *, given_only: bool = False) -> None:
@@ -142,7 +145,10 @@ def add_flags(parser: argparse.ArgumentParser, cls: type, *, given_only: bool = 
         else:
             shown = "default: " + (spec.show or _show)(default)
         kw["default"] = None if given_only else default
-        kw["help"] = f"{spec.help} ({shown})"
+        if "choices" not in kw and kw.get("action") is None:
+            kw.setdefault("metavar", flag_names(spec, f.name)[0].lstrip("-").replace("-", "_").upper())
+        old = "".join(f"; {name} is its old spelling" for name in spec.deprecated)
+        kw["help"] = f"{spec.help} ({shown}{old})"
         parser.add_argument(*flag_names(spec, f.name), **kw)
         for old in spec.deprecated:
             _DEPRECATED[old] = flag_names(spec, f.name)[0]

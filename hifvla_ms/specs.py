@@ -57,10 +57,17 @@ def load_spec(kind: str, name: str) -> dict:
 
 
 def merge_spec_and_flags(
-    parser, kind: str, name: str | None, table: str, fields: set[str], flags: dict
+    parser,
+    kind: str,
+    name: str | None,
+    table: str,
+    fields: set[str],
+    flags: dict,
+    renamed: dict[str, str] | None = None,
 ) -> dict:
     """Values for a CLI config: the spec's `[table]` (when `name` is given) overlaid by the flags that
-    were set (not None). Unknown spec keys and unreadable specs are argparse errors naming the fix."""
+    were set (not None). Unknown spec keys and unreadable specs are argparse errors naming the fix;
+    an old key in `renamed` (old -> new) is read as the new one, with a warning."""
     values: dict = {}
     if name:
         try:
@@ -69,6 +76,12 @@ def merge_spec_and_flags(
             parser.error(str(exc))
         print(f"[{parser.prog}] {kind} spec: {spec['_path']}", file=sys.stderr)
         values.update(spec.get(table, {}))
+        for old, new in (renamed or {}).items():
+            if old in values:
+                print(
+                    f"warning: {spec['_path']}: key {old!r} is deprecated; call it {new!r}", file=sys.stderr
+                )
+                values.setdefault(new, values.pop(old))
     unknown = set(values) - fields
     if unknown:
         parser.error(f"{kind} spec {name!r} has unknown keys {sorted(unknown)}; known: {sorted(fields)}")

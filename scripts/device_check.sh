@@ -66,7 +66,7 @@ check eval_refills 240 $PY -m hifvla_ms.eval --policy expert --task PressButtons
 check eval_results 30 $CHECK eval-results "$OUT/eval" --episodes $EVAL_EPISODES
 
 # 6. A collection of 16 episodes at N=16 with motion (block matching: PyAV is not bundled), validated.
-check collect 240 $PY -m hifvla_ms.collect --task PressButtonsInOrder-v1 --num-episodes $COLLECT \
+check collect 240 $PY -m hifvla_ms.collect --task PressButtonsInOrder-v1 --episodes-per-task $COLLECT \
     --num-envs $COLLECT --backend $BACKEND --cameras base --image-size 128 --motion blockmatch --out "$OUT/collect"
 check validate 60 $PY -m hifvla_ms.data validate "$OUT/collect"
 

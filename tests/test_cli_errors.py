@@ -63,7 +63,7 @@ def test_collect_exits_1_when_short_after_writing_what_it_kept(tmp_path, capsys)
     from hifvla_ms.collect import main
 
     argv = ["--task", "PressButtonsInOrder-v1", "--policy", "random", "--obs", "state", "--motion", "none"]
-    argv += ["--num-episodes", "1", "--num-envs", "1", "--backend", "cpu", "--out", str(tmp_path)]
+    argv += ["--episodes-per-task", "1", "--num-envs", "1", "--backend", "cpu", "--out", str(tmp_path)]
     argv += ["--keep-failed"]
     assert main(argv) == 0  # a random episode is kept with --keep-failed: the count is met
     argv = [a for a in argv if a != "--keep-failed"]

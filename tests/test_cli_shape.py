@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib
+import re
 from pathlib import Path
 
 import pytest
@@ -30,7 +31,7 @@ LIBRARY = ("envs", "experts", "motion", "data", "policies", "viewer", "specs", "
 # The demo still calls the collect and eval CLIs' pipelines until those move (issue 16, part 4).
 PENDING = {("hifvla_ms.demo", "hifvla_ms.collect"), ("hifvla_ms.demo", "hifvla_ms.eval")}
 # CLIs with their own flags, built from a config dataclass (`hifvla_ms.flags`).
-FLAG_CLIS = ("hifvla_ms.train", "hifvla_ms.serve")
+FLAG_CLIS = ("hifvla_ms.collect", "hifvla_ms.train", "hifvla_ms.serve")
 
 
 def module_name(path: Path) -> str:
@@ -107,11 +108,26 @@ def test_shared_flags_agree_across_clis():
     seen: dict[str, tuple] = {}
     for cli in FLAG_CLIS:
         for action in importlib.import_module(cli).build_parser()._actions:
-            for name in action.option_strings:
-                if name in ("--backend", "--device", "--seed", "--num-envs"):
-                    seen.setdefault(name, (cli, action.choices, action.default))
-                    first, choices, default = seen[name]
-                    assert (action.choices, action.default) == (choices, default), (
-                        f"{name}: {cli} has {action.choices}/{action.default}, {first} {choices}/{default}"
-                    )
-    assert seen["--device"][1] == ("auto", "cpu", "cuda") and seen["--device"][2] == "auto"
+            name = (action.option_strings or [""])[0]
+            if name in ("--backend", "--device", "--seed", "--num-envs", "--episodes-per-task"):
+                shown = re.search(r"\(default: ([^;)]*)", action.help).group(1)  # a spec CLI parses to None
+                first, choices, default = seen.setdefault(name, (cli, action.choices, shown))
+                assert (action.choices, shown) == (choices, default), (
+                    f"{name}: {cli} has {action.choices}/{shown}, {first} {choices}/{default}"
+                )
+            assert name not in ("--num-episodes", "--episodes"), f"{cli}: the flag is --episodes-per-task"
+    assert seen["--device"][1:] == (("auto", "cpu", "cuda"), "auto")
+    assert seen["--backend"][1:] == (("auto", "cpu", "gpu"), "auto")
+
+
+def test_old_spellings_still_work_and_say_the_new_one(tmp_path, capsys):
+    from hifvla_ms.collect import parse_args
+
+    state = ["--task", "PressButtonsInOrder-v1", "--obs", "state", "--motion", "none"]
+    assert parse_args([*state, "--num-episodes", "5"]).episodes_per_task == 5
+    assert "--num-episodes is deprecated; use --episodes-per-task" in capsys.readouterr().err
+    recipe = tmp_path / "old.toml"
+    recipe.write_text("[collect]\nnum_episodes = 4\n")
+    assert parse_args([*state, "--recipe", str(recipe)]).episodes_per_task == 4
+    assert "key 'num_episodes' is deprecated; call it 'episodes_per_task'" in capsys.readouterr().err
+    assert parse_args([*state, "--recipe", str(recipe), "--episodes-per-task", "6"]).episodes_per_task == 6

@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 from interop_helpers import maniskill_replay
 
-from hifvla_ms.collect import CollectConfig, collect, parse_args
+from hifvla_ms.collect import parse_args
+from hifvla_ms.collection import CollectConfig, collect
 from hifvla_ms.data import DatasetError, validate_dataset
 from hifvla_ms.data.__main__ import main as data_main
 from hifvla_ms.data.loader import WindowDataset, collate_windows
 from hifvla_ms.envs import our_task_ids
 
-SMALL = dict(num_episodes=2, num_envs=2, backend="cpu", image_size=64, cameras=["base", "hand"], seed=0)
+SMALL = dict(episodes_per_task=2, num_envs=2, backend="cpu", image_size=64, cameras=["base", "hand"], seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +122,7 @@ def test_kill_then_resume_loses_and_repeats_nothing(tmp_path):
         "hifvla_ms.collect",
         "--task",
         task,
-        "--num-episodes",
+        "--episodes-per-task",
         "4",
         "--num-envs",
         "2",
@@ -184,12 +185,14 @@ def test_episodes_dropped_at_the_quota_stay_collectable(tmp_path):
     log says so, and a --resume to 2 episodes collects exactly that seed instead of burning it."""
     task = "PressButtonsInOrder-v1"
     cfg = dict(tasks=[task], backend="cpu", obs="state", motion="none", seed=0, out=tmp_path)
-    collect(CollectConfig(num_episodes=1, num_envs=2, frames_per_env_per_batch=160, **cfg))  # 160 = max steps
+    collect(
+        CollectConfig(episodes_per_task=1, num_envs=2, frames_per_env_per_batch=160, **cfg)
+    )  # 160 = max steps
     log = [json.loads(x) for x in (tmp_path / ".shards" / task / "attempts.jsonl").read_text().splitlines()]
     rows = sorted((a["seed"], a["kept"], a.get("dropped")) for a in log)
     assert rows[0] == (0, True, None) and len(rows) >= 2
     assert all(kept is False and dropped == "quota" for _, kept, dropped in rows[1:]), rows
-    collect(CollectConfig(num_episodes=2, num_envs=1, resume=True, **cfg))  # one env: the next seed wins
+    collect(CollectConfig(episodes_per_task=2, num_envs=1, resume=True, **cfg))  # one env: the next seed wins
     doc = json.loads((tmp_path / f"{task}.json").read_text())
     seeds = sorted(e["episode_seed"] for e in doc["episodes"])
     assert seeds == [0, rows[1][0]], (seeds, rows)

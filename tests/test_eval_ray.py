@@ -112,13 +112,13 @@ def test_shard_that_fails_again_is_reported_as_infra_error_and_resume_reruns_it(
 def test_collect_on_ray_writes_one_dataset_with_distinct_seeds(local_ray, tmp_path):
     import json
 
-    from hifvla_ms.collect import CollectConfig, collect
+    from hifvla_ms.collection import CollectConfig, collect
     from hifvla_ms.data import validate_dataset
 
     out = tmp_path / "data"
     cfg = CollectConfig(
         tasks=[BUTTONS],
-        num_episodes=4,
+        episodes_per_task=4,
         num_envs=1,
         backend="cpu",
         obs="state",

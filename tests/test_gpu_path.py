@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from torch.overrides import TorchFunctionMode
 from torchrl.envs.utils import step_mdp
 
-import hifvla_ms.collect as collect_mod
+import hifvla_ms.collection.pipeline as collect_mod
 import hifvla_ms.envs as envs_mod
 from hifvla_ms.evaluation.runner import run_task
 
@@ -137,7 +137,7 @@ def test_collector_dataset_holds_each_steps_own_frame(monkeypatch, tmp_path, dev
     monkeypatch.setattr(collect_mod, "_make_policy", lambda cfg, task_id, n, dev: TargetPolicy(n))
     cfg = collect_mod.CollectConfig(
         tasks=[TASK_ID],
-        num_episodes=3,
+        episodes_per_task=3,
         num_envs=2,
         backend="gpu",
         cameras=["base"],
@@ -210,7 +210,7 @@ def test_collector_reads_the_device_once_per_step_not_per_env(monkeypatch, tmp_p
     for n in (2, 6):
         cfg = collect_mod.CollectConfig(
             tasks=[TASK_ID],
-            num_episodes=n,
+            episodes_per_task=n,
             num_envs=n,
             cameras=["base"],
             motion="none",

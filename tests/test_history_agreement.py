@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from hifvla_ms.collect import CollectConfig, collect
+from hifvla_ms.collection import CollectConfig, collect
 from hifvla_ms.data.loader import WindowDataset
 from hifvla_ms.policies.base import PolicyRequirements
 from hifvla_ms.policies.history import HistorySupplier
@@ -21,7 +21,7 @@ def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("agree")
     cfg = CollectConfig(
         tasks=["PressButtonsInOrder-v1"],
-        num_episodes=1,
+        episodes_per_task=1,
         num_envs=1,
         backend="cpu",
         image_size=SIZE,

@@ -16,14 +16,16 @@ import numpy as np
 import pytest
 from interop_helpers import maniskill_replay
 
-from hifvla_ms.collect import CollectConfig, collect
+from hifvla_ms.collection import CollectConfig, collect
 from hifvla_ms.envs import our_task_ids
 from hifvla_ms.envs.registry import replayable_env_id, task_id_of
 from hifvla_ms.specs import task_file_stem
 
 VARIANTS = ["PressButtonsInOrder-v1:no_cue", "PlaceBlocksOnPlates-v1:two_blocks"]
 KEYS = [*our_task_ids(), *VARIANTS]
-STATE = dict(num_episodes=2, num_envs=2, backend="cpu", obs="state", motion="none", image_size=32, seed=0)
+STATE = dict(
+    episodes_per_task=2, num_envs=2, backend="cpu", obs="state", motion="none", image_size=32, seed=0
+)
 
 
 @pytest.fixture(scope="module")

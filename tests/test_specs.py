@@ -63,7 +63,7 @@ def test_suite_entry_with_class_owned_keys_is_an_error_naming_the_fix(tmp_path):
 
 
 def test_all_means_every_registered_task():
-    from hifvla_ms.collect import CollectConfig
+    from hifvla_ms.collection import CollectConfig
     from hifvla_ms.envs import our_task_ids
 
     assert expand_task_keys("all") == our_task_ids() == CollectConfig(tasks="all").tasks

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hifvla_ms.collect import CollectConfig, collect
+from hifvla_ms.collection import CollectConfig, collect
 from hifvla_ms.view import main as view_main
 from hifvla_ms.viewer import (
     FORESIGHT_KEY,
@@ -35,7 +35,13 @@ def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("viewdata")
     collect(
         CollectConfig(
-            tasks=[TASK], num_episodes=1, num_envs=1, backend="cpu", image_size=64, cameras=["base"], out=out
+            tasks=[TASK],
+            episodes_per_task=1,
+            num_envs=1,
+            backend="cpu",
+            image_size=64,
+            cameras=["base"],
+            out=out,
         )
     )
     return out

@@ -1,27 +1,24 @@
-"""`python -m hifvla_ms.collect`: scripted-expert demonstrations into a ManiSkill-compatible dataset.
+"""The collection pipeline: scripted-expert demonstrations into a ManiSkill-compatible dataset.
 
-    python -m hifvla_ms.collect --task PressButtonsInOrder-v1[,CoverAndStack-v1,...] | --recipe default
-        --num-episodes N --num-envs K --backend auto|cpu|gpu --obs rgb|state --cameras base,hand
-        --image-size 256 --motion mpeg4|h264|blockmatch|none --seed S --out DIR
-        [--resume] [--keep-failed] [--policy expert|random] [--exact-reset] [--ray [ADDRESS] --ray-shards K]
-
-A TorchRL `Collector` drives the batched env (`hifvla_ms.envs.make_env`) with the policy as a
-TensorDict module; finished episodes are written durably one by one (see `hifvla_ms.data.writer`)
-and consolidated into `DIR/<task>.h5` + `DIR/<task>.json` at the end of each task. With `--ray`,
-K Ray actors collect with disjoint seeds and stream their episodes to the same writer
-(`hifvla_ms.data.ray_collect`).
+`collect(CollectConfig(...))` is what `python -m hifvla_ms.collect`, the demo, the tests and the
+benchmarks run. A TorchRL `Collector` drives the batched env (`hifvla_ms.envs.make_env`) with the
+policy as a TensorDict module; finished episodes are written durably one by one (see
+`hifvla_ms.data.writer`) and consolidated into `DIR/<task>.h5` + `DIR/<task>.json` at the end of
+each task. With `ray` set, K Ray actors collect with disjoint seeds and stream their episodes to the
+same writer (`hifvla_ms.data.ray_collect`). `CollectConfig`'s `flag(...)` fields are the CLI's
+flags and the recipe keys (`collectors/*.toml`): their help and defaults are spelled only here.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -32,45 +29,61 @@ from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
 from hifvla_ms.data.ray_collect import RayShardsFailed
 from hifvla_ms.data.writer import DatasetWriter
-from hifvla_ms.distributed import add_ray_flags, shard_backend
-from hifvla_ms.specs import expand_task_keys, merge_spec_and_flags, resolve_task_key, task_file_stem
+from hifvla_ms.distributed import RayOptions, shard_backend
+from hifvla_ms.flags import Backend, flag
+from hifvla_ms.specs import expand_task_keys, resolve_task_key, task_file_stem
 
 CONTROL_MODE = "pd_ee_delta_pose"
+RENAMED_KEYS = {"num_episodes": "episodes_per_task"}  # old recipe key -> its name now (still read)
 
 
 @dataclass
-class CollectConfig:
-    """One collection run; the fields mirror the command-line flags and the recipe keys."""
+class CollectConfig(RayOptions):
+    """One collection run. The `flag(...)` fields are `python -m hifvla_ms.collect`'s flags and the
+    keys of a recipe's `[collect]` table."""
 
-    tasks: list[str] = field(default_factory=lambda: ["PressButtonsInOrder-v1"])
-    num_episodes: int = 3
-    num_envs: int = 2
-    backend: str = "auto"
-    obs: str = "rgb"
-    cameras: list[str] = field(default_factory=lambda: ["base", "hand"])
-    image_size: int = 128
-    motion: str = "mpeg4"
-    seed: int = 0
-    out: Path = Path("outputs/collect")
-    resume: bool = False
-    keep_failed: bool = False
-    policy: str = "expert"
-    expert_noise: float = 0.0
-    max_attempts_factor: int = 3
-    exact_reset: bool = False  # a seed's episode independent of what its worker ran before (CPU)
-    frames_per_env_per_batch: int = 16
-    ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
-    ray_shards: int = 2
-    ray_retries: int = 1
+    tasks: list[str] = flag(
+        default_factory=lambda: ["PressButtonsInOrder-v1"],
+        name="--task",
+        comma=True,
+        help="task ids, comma-separated (Task-v1 or Task-v1:variant), or all",
+    )
+    episodes_per_task: int = flag(3, help="episodes kept per task", deprecated=("--num-episodes",))
+    num_envs: int = flag(2, help="envs stepped together")
+    backend: Backend = flag("auto", help="simulator (auto: the GPU where present)")
+    obs: Literal["rgb", "state"] = flag("rgb", help="record camera images and state, or state only")
+    cameras: list[str] = flag(
+        default_factory=lambda: ["base", "hand"], comma=True, help="cameras recorded, comma-separated"
+    )
+    image_size: int = flag(128, help="camera images are this many pixels square")
+    motion: str = flag(
+        "mpeg4", choices=MOTION_METHODS, help="motion source of each kept episode's motion vectors"
+    )
+    seed: int = flag(0, help="first episode seed (the next ones follow it)")
+    out: Path = flag(Path("outputs/collect"), help="dataset folder")
+    resume: bool = flag(False, help="continue the dataset in --out to the requested count")
+    keep_failed: bool = flag(False, help="keep the episodes that fail too")
+    policy: Literal["expert", "random"] = flag(
+        "expert", help="who acts: the task's scripted expert, or random"
+    )
+    expert_noise: float = flag(0.0, help="std of the Gaussian noise added to the expert's actions")
+    max_attempts_factor: int = flag(
+        3, help="give up on a task after episodes-per-task * factor + num-envs attempts"
+    )
+    exact_reset: bool = flag(
+        False, help="rebuild the PhysX scene per episode (CPU): same seed, same episode whatever ran before"
+    )
+    frames_per_env_per_batch: int = flag(16, help="steps of each env in one TorchRL collector batch")
 
     def __post_init__(self) -> None:
         self.tasks = expand_task_keys(self.tasks)  # "all" -> every registered task
+        self.out = Path(self.out)  # a recipe gives a string
 
     def validate(self) -> None:
         for t in self.tasks:
             resolve_task_key(t)  # unknown ids and variants are errors naming the known ones
-        if self.num_episodes < 1 or self.num_envs < 1:
-            raise ValueError("--num-episodes and --num-envs must be >= 1")
+        if self.episodes_per_task < 1 or self.num_envs < 1:
+            raise ValueError("--episodes-per-task and --num-envs must be >= 1")
         if self.motion not in MOTION_METHODS:
             raise ValueError(f"--motion must be one of {MOTION_METHODS}, got {self.motion!r}")
         if self.obs == "state" and self.motion != "none":
@@ -89,12 +102,7 @@ class CollectConfig:
                         f"no scripted expert for {task_id}; experts exist for {', '.join(sorted(EXPERTS))} "
                         "(or collect it with --policy random)"
                     )
-        if self.ray is not None:
-            if self.ray_shards < 1 or self.ray_retries < 0:
-                raise ValueError("--ray-shards must be >= 1 and --ray-retries >= 0")
-            from hifvla_ms.distributed import require_ray
-
-            require_ray()  # RayUnavailableError says how to install it
+        self.check_ray()  # RayUnavailableError says how to install it
 
 
 class SeedSchedule:
@@ -226,7 +234,7 @@ def shard_attempts(
 
 
 def collect_task(cfg: CollectConfig, task_key: str) -> dict:
-    """Collect `cfg.num_episodes` kept episodes of `task_key` (`Task-v1` or `Task-v1:variant`) into
+    """Collect `cfg.episodes_per_task` kept episodes of `task_key` (`Task-v1` or `Task-v1:variant`) into
     `cfg.out/<stem>.h5`; return its summary. With `cfg.ray` set, the attempts run on Ray shards."""
     out = Path(cfg.out)
     task_id, task_kwargs = resolve_task_key(task_key)
@@ -260,15 +268,15 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
     used = writer.used_seeds()
     attempt = max([a["attempt"] for a in attempts_log], default=-1) + 1
     kept = len(kept_seeds)
-    max_attempts = cfg.num_episodes * cfg.max_attempts_factor + cfg.num_envs
+    max_attempts = cfg.episodes_per_task * cfg.max_attempts_factor + cfg.num_envs
     stats: dict = {"env_steps": 0}
     per_node: dict[str, int] = {}
     new_attempts = successes = 0
     motion_s = 0.0
     t0 = time.perf_counter()
     bar = tqdm(
-        total=cfg.num_episodes,
-        initial=min(kept, cfg.num_episodes),
+        total=cfg.episodes_per_task,
+        initial=min(kept, cfg.episodes_per_task),
         desc=f"{task_id:<24}",
         unit="ep",
         dynamic_ncols=True,
@@ -276,7 +284,7 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
     )
     source = None
     try:
-        if kept < cfg.num_episodes:
+        if kept < cfg.episodes_per_task:
             if env is not None:
                 env.set_seed_schedule(SeedSchedule(cfg.seed, used))
                 source = iter_attempts(cfg, task_id, env, stats)
@@ -302,7 +310,7 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
                     keep = record.succeeded or cfg.keep_failed
                     successes += record.succeeded
                     new_attempts += 1
-                    written = keep and kept < cfg.num_episodes
+                    written = keep and kept < cfg.episodes_per_task
                     if written:
                         m0 = time.perf_counter()
                         if not record.motion:  # Ray shards attach motion on their node
@@ -318,7 +326,7 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
                     success=f"{successes / max(new_attempts, 1):.0%}",
                     steps_s=f"{stats['env_steps'] / (time.perf_counter() - t0):.1f}",
                 )
-                if kept >= cfg.num_episodes or new_attempts >= max_attempts:
+                if kept >= cfg.episodes_per_task or new_attempts >= max_attempts:
                     break
     except RayShardsFailed as exc:  # what the other shards delivered is written; --resume goes on
         print(f"warning: {task_key}: Ray collection shards failed: {exc}", file=sys.stderr)
@@ -331,16 +339,16 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
     env_steps = stats["env_steps"]
     total = writer.consolidate()
     wall = time.perf_counter() - t0
-    if kept < cfg.num_episodes:
+    if kept < cfg.episodes_per_task:
         print(
-            f"warning: {task_id}: only {kept}/{cfg.num_episodes} episodes kept after {new_attempts} attempts "
+            f"warning: {task_id}: only {kept}/{cfg.episodes_per_task} episodes kept after {new_attempts} attempts "
             f"(success {successes / max(new_attempts, 1):.0%}); raise max_attempts_factor or check the policy",
             file=sys.stderr,
         )
     return dict(
         task=task_key,
         episodes=total,
-        requested=cfg.num_episodes,
+        requested=cfg.episodes_per_task,
         attempts=new_attempts,
         success_rate=round(successes / new_attempts, 4) if new_attempts else None,
         env_steps=env_steps,
@@ -387,102 +395,6 @@ def format_summary(summary: dict) -> str:
     return "\n".join(rows)
 
 
-def parse_args(argv: list[str] | None = None) -> CollectConfig:
-    parser = argparse.ArgumentParser(
-        prog="python -m hifvla_ms.collect",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--task", help="comma-separated task ids (Task-v1 or Task-v1:variant), or 'all'")
-    parser.add_argument(
-        "--recipe", help="collectors/<name>.toml or a path; its [collect] table gives the defaults"
-    )
-    parser.add_argument("--num-episodes", type=int)
-    parser.add_argument("--num-envs", type=int)
-    parser.add_argument("--backend", choices=("auto", "cpu", "gpu"))
-    parser.add_argument("--obs", choices=("rgb", "state"))
-    parser.add_argument("--cameras", help="comma-separated, e.g. base,hand")
-    parser.add_argument("--image-size", type=int)
-    parser.add_argument("--motion", choices=MOTION_METHODS)
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--out", type=Path)
-    parser.add_argument(
-        "--resume", action="store_true", help="continue the dataset in --out to the requested count"
-    )
-    parser.add_argument("--keep-failed", action="store_true", default=None)
-    parser.add_argument("--policy", choices=("expert", "random"))
-    parser.add_argument("--expert-noise", type=float)
-    parser.add_argument(
-        "--exact-reset",
-        action="store_true",
-        default=None,
-        help="rebuild the PhysX scene per episode (CPU): same seed, same episode whatever ran before",
-    )
-    add_ray_flags(parser, "collect")
-    args = parser.parse_args(argv)
-    if not args.recipe and not args.task:
-        parser.error("give --task T[,T...] or --recipe NAME (e.g. --recipe default)")
-    flags = dict(
-        tasks=(args.task if args.task == "all" else args.task.split(",")) if args.task else None,
-        num_episodes=args.num_episodes,
-        num_envs=args.num_envs,
-        backend=args.backend,
-        obs=args.obs,
-        cameras=args.cameras.split(",") if args.cameras else None,
-        image_size=args.image_size,
-        motion=args.motion,
-        seed=args.seed,
-        out=args.out,
-        keep_failed=args.keep_failed,
-        policy=args.policy,
-        expert_noise=args.expert_noise,
-        ray=args.ray,
-        ray_shards=args.ray_shards,
-        ray_retries=args.ray_retries,
-        exact_reset=args.exact_reset,
-    )
-    values = merge_spec_and_flags(
-        parser, "collectors", args.recipe, "collect", set(CollectConfig.__dataclass_fields__), flags
-    )
-    values["resume"] = args.resume
-    cfg = CollectConfig(**values)
-    cfg.out = Path(cfg.out)
-    try:
-        cfg.validate()
-    except (ValueError, RuntimeError) as exc:  # UnknownTaskError lists the known ids; Ray missing
-        parser.error(str(exc))
-    return cfg
-
-
 def short_tasks(summary: dict) -> list[str]:
     """The tasks of a summary that kept fewer episodes than requested."""
     return [t["task"] for t in summary["tasks"].values() if t["episodes"] < t["requested"]]
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Exit 0 when every task kept its count, 1 when one fell short (what was kept is written),
-    2 for bad input."""
-    cfg = parse_args(argv)
-    try:
-        summary = collect(cfg)
-    except FileExistsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(format_summary(summary))
-    print(
-        f"dataset: {cfg.out}/  (summary: {cfg.out / 'summary.json'}; check it with "
-        f"`python -m hifvla_ms.data validate {cfg.out}`)"
-    )
-    short = [t for t in short_tasks(summary) if t in cfg.tasks]
-    if short:
-        print(
-            f"error: kept fewer episodes than requested for {', '.join(short)} (the episodes kept are in "
-            f"{cfg.out}); raise max_attempts_factor, check the policy, or continue with --resume",
-            file=sys.stderr,
-        )
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
