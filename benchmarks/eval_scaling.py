@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from hifvla_ms.eval import EvalConfig, policy_factory, resolve_tasks
+from hifvla_ms.evaluation.pipeline import EvalConfig, policy_factory, resolve_tasks
 from hifvla_ms.evaluation.runner import run_task
 
 
@@ -74,7 +74,7 @@ def ray_table(task: str, episodes: int, total_envs: int, shard_counts: list[int]
     from pathlib import Path
 
     from hifvla_ms.distributed import require_ray
-    from hifvla_ms.eval import evaluate
+    from hifvla_ms.evaluation.pipeline import evaluate
 
     ray = require_ray()
     t0 = time.perf_counter()

@@ -13,19 +13,35 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from hifvla_ms.collection import CollectConfig, collect, format_summary
 from hifvla_ms.data import validate_dataset
-from hifvla_ms.eval import EvalConfig, evaluate
+from hifvla_ms.evaluation.pipeline import EvalConfig, evaluate
+from hifvla_ms.flags import flag, flag_values, parser_for, warn_deprecated
 from hifvla_ms.specs import load_spec
 
 MARKER = ".hifvla-demo.json"  # written into --out by the demo: the folders below are its own
 DEMO_PARTS = ("data", "eval", "train", "eval_hif")
+
+
+@dataclass
+class DemoConfig:
+    out: Path = flag(Path("outputs/demo"), help="the demo's folder (it removes only what it wrote there)")
+    episodes_per_task: int | None = flag(
+        None,
+        help="override the recipe's episodes per task",
+        show=lambda _: "the recipe's",
+        deprecated=("--episodes",),
+    )
+
+
+def build_parser():
+    return parser_for(DemoConfig, "python -m hifvla_ms.demo", __doc__)
 
 
 def claim_output(out: Path) -> None:
@@ -51,12 +67,8 @@ def claim_output(out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    parser.add_argument("--episodes", type=int, default=None, help="override the recipe's episodes per task")
-    args = parser.parse_args(argv)
+    args = DemoConfig(**flag_values(DemoConfig, build_parser().parse_args(argv)))
+    warn_deprecated(sys.argv[1:] if argv is None else argv)
     recipe = load_spec("collectors", "default")["collect"]
     data_dir = args.out / "data"
     try:
@@ -65,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     cfg = CollectConfig(**{**recipe, "out": data_dir})
-    if args.episodes:
-        cfg.episodes_per_task = args.episodes
+    if args.episodes_per_task:
+        cfg.episodes_per_task = args.episodes_per_task
     summary = collect(cfg)
     print(format_summary(summary))
     problems, _ = validate_dataset(data_dir)

@@ -6,7 +6,6 @@ and then `require_ray` says how to install it when it is missing.
 
 from __future__ import annotations
 
-import argparse
 import queue
 import threading
 from collections.abc import Callable, Iterator
@@ -75,23 +74,6 @@ class RayOptions:
         if self.ray_shards < 1 or self.ray_retries < 0:
             raise ValueError("--ray-shards must be >= 1 and --ray-retries >= 0")
         require_ray()
-
-
-def add_ray_flags(parser: argparse.ArgumentParser, what: str) -> None:
-    """`--ray [ADDRESS]`, `--ray-shards`, `--ray-retries` (the CLI's config fields `ray`, `ray_shards`, `ray_retries`)."""
-    parser.add_argument(
-        "--ray",
-        nargs="?",
-        const="local",
-        metavar="ADDRESS",
-        help=f"{what} on Ray shards: alone, a local Ray instance (ray.init()); or auto | ray://HOST:10001",
-    )
-    parser.add_argument(
-        "--ray-shards", type=int, help="number of Ray shards (default 2), each --num-envs envs"
-    )
-    parser.add_argument(
-        "--ray-retries", type=int, help="tries of a failed Ray shard after its first (default 1)"
-    )
 
 
 def describe_failure(shard: int, exc: BaseException) -> str:

@@ -51,6 +51,7 @@ class FlagSpec:
     parse: Callable[[str], Any] | None = None  # converts the text; default: from the annotation
     comma: bool = False  # a list given as A,B,C (else space-separated values)
     required: bool = False  # the CLI needs it although the dataclass has a default
+    positional: bool = False  # an optional positional argument (nargs="?") instead of --name
     show: Callable[[Any], str] | None = None  # how the help prints the default
     argparse: dict = dataclasses.field(default_factory=dict)  # e.g. nargs="?", const=..., metavar=...
 
@@ -149,6 +150,11 @@ def add_flags(parser: argparse.ArgumentParser, cls: type, *, given_only: bool = 
             kw.setdefault("metavar", flag_names(spec, f.name)[0].lstrip("-").replace("-", "_").upper())
         old = "".join(f"; {name} is its old spelling" for name in spec.deprecated)
         kw["help"] = f"{spec.help} ({shown}{old})"
+        if spec.positional:
+            del kw["dest"]
+            kw.pop("metavar", None)
+            parser.add_argument(f.name, nargs="?", **kw)
+            continue
         parser.add_argument(*flag_names(spec, f.name), **kw)
         for old in spec.deprecated:
             _DEPRECATED[old] = flag_names(spec, f.name)[0]

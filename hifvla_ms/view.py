@@ -12,41 +12,42 @@ holds datasets in the same format. Episode indices run over all files of PATH (s
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+from hifvla_ms.flags import flag, flag_values, parser_for
 from hifvla_ms.motion import MOTION_SOURCES
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
-        prog="python -m hifvla_ms.view",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+@dataclass
+class ViewConfig:
+    path: Path | None = flag(
+        None,
+        positional=True,
+        help="dataset .h5, collection folder or eval DIR",
+        show=lambda _: "none: live mode",
     )
-    parser.add_argument("path", nargs="?", type=Path, help="dataset .h5, collection folder or eval DIR")
-    parser.add_argument("--episode", type=int, help="episode index in PATH (default 0)")
-    parser.add_argument(
-        "--grid", type=int, default=1, help="episodes of the same task shown side by side (<= 16)"
-    )
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8080)
-    parser.add_argument("--export", type=Path, metavar="OUT.html", help="write a standalone page and exit")
-    parser.add_argument(
-        "--screenshot", type=Path, metavar="OUT.png", help="save a headless screenshot and exit"
-    )
-    parser.add_argument("--step", type=int, default=0, help="step shown by --screenshot")
-    parser.add_argument("--task", help="live mode: task id to run")
-    parser.add_argument("--seed", type=int, default=0, help="live mode: first episode seed")
-    parser.add_argument("--policy", default="expert", choices=("expert", "random"), help="live mode policy")
-    parser.add_argument(
-        "--motion",
-        default="mpeg4",
-        choices=sorted(MOTION_SOURCES),
-        help="live mode motion source (default: %(default)s)",
-    )
-    args = parser.parse_args(argv)
+    episode: int | None = flag(None, help="episode index in PATH", show=lambda _: "0")
+    grid: int = flag(1, help="episodes of the same task shown side by side (<= 16)")
+    host: str = flag("127.0.0.1", help="bind address (loopback: this machine only)")
+    port: int = flag(8080, help="TCP port (0: any free port)")
+    export: Path | None = flag(None, metavar="OUT.html", help="write a standalone page and exit")
+    screenshot: Path | None = flag(None, metavar="OUT.png", help="save a headless screenshot and exit")
+    step: int = flag(0, help="step shown by --screenshot")
+    task: str | None = flag(None, help="live mode: task id to run")
+    seed: int = flag(0, help="live mode: first episode seed")
+    policy: str = flag("expert", choices=("expert", "random"), help="live mode policy")
+    motion: str = flag("mpeg4", choices=lambda: sorted(MOTION_SOURCES), help="live mode motion source")
+
+
+def build_parser():
+    return parser_for(ViewConfig, "python -m hifvla_ms.view", __doc__)
+
+
+def parse_args(argv: list[str] | None = None) -> ViewConfig:
+    parser = build_parser()
+    args = ViewConfig(**flag_values(ViewConfig, parser.parse_args(argv)))
     if (args.path is None) == (args.task is None):
         parser.error("give a dataset PATH, or --task T for live mode (not both)")
     if args.task and (args.export or args.screenshot or args.episode is not None):

@@ -28,10 +28,15 @@ CLIS = {
 PIPELINES = ("hifvla_ms.collection", "hifvla_ms.evaluation", "hifvla_ms.training")
 # Below the pipelines: what a pipeline is built from. None of it may import a pipeline or a CLI.
 LIBRARY = ("envs", "experts", "motion", "data", "policies", "viewer", "specs", "distributed", "flags")
-# The demo still calls the collect and eval CLIs' pipelines until those move (issue 16, part 4).
-PENDING = {("hifvla_ms.demo", "hifvla_ms.collect"), ("hifvla_ms.demo", "hifvla_ms.eval")}
 # CLIs with their own flags, built from a config dataclass (`hifvla_ms.flags`).
-FLAG_CLIS = ("hifvla_ms.collect", "hifvla_ms.train", "hifvla_ms.serve")
+FLAG_CLIS = (
+    "hifvla_ms.collect",
+    "hifvla_ms.eval",
+    "hifvla_ms.train",
+    "hifvla_ms.serve",
+    "hifvla_ms.view",
+    "hifvla_ms.demo",
+)
 
 
 def module_name(path: Path) -> str:
@@ -72,10 +77,7 @@ def test_the_scanner_sees_lazy_and_from_imports():
 
 def test_no_cli_imports_another_cli_and_nothing_imports_a_cli():
     bad = sorted(
-        (mod, dep)
-        for mod, deps in import_graph().items()
-        for dep in deps
-        if dep in CLIS and dep != mod and (mod, dep) not in PENDING
+        (mod, dep) for mod, deps in import_graph().items() for dep in deps if dep in CLIS and dep != mod
     )
     assert not bad, f"CLIs are the top layer: call the pipeline module instead: {bad}"
 
@@ -106,10 +108,13 @@ def test_every_flag_has_help_that_shows_its_default(cli):
 def test_shared_flags_agree_across_clis():
     """A flag that several CLIs take has one spelling, one set of choices and one default."""
     seen: dict[str, tuple] = {}
+    for cli in ("hifvla_ms.collect", "hifvla_ms.eval"):  # same meaning: episodes of each task
+        names = {n for a in importlib.import_module(cli).build_parser()._actions for n in a.option_strings}
+        assert "--episodes-per-task" in names and "--num-envs" in names, cli
     for cli in FLAG_CLIS:
         for action in importlib.import_module(cli).build_parser()._actions:
             name = (action.option_strings or [""])[0]
-            if name in ("--backend", "--device", "--seed", "--num-envs", "--episodes-per-task"):
+            if name in ("--backend", "--device", "--seed", "--num-envs"):
                 shown = re.search(r"\(default: ([^;)]*)", action.help).group(1)  # a spec CLI parses to None
                 first, choices, default = seen.setdefault(name, (cli, action.choices, shown))
                 assert (action.choices, shown) == (choices, default), (

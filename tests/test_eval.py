@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from hifvla_ms.envs import our_task_ids
-from hifvla_ms.eval import EvalConfig, evaluate, main, parse_args, policy_factory
+from hifvla_ms.eval import main, parse_args
+from hifvla_ms.evaluation.pipeline import EvalConfig, evaluate, policy_factory
 from hifvla_ms.evaluation.results import compare_results, merge_results
 from hifvla_ms.evaluation.runner import run_task
 from hifvla_ms.evaluation.server import PolicyServer

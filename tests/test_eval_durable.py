@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hifvla_ms.eval import EvalConfig, evaluate, main
+from hifvla_ms.eval import main
 from hifvla_ms.evaluation.durable import (
     EPISODES_FILE,
     OutputExistsError,
@@ -20,6 +20,7 @@ from hifvla_ms.evaluation.durable import (
     build_results,
     read_jsonl,
 )
+from hifvla_ms.evaluation.pipeline import EvalConfig, evaluate
 
 BUTTONS = "PressButtonsInOrder-v1"
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,8 +10,8 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is the optional extra hifvla-ms[ray]")
 
-from hifvla_ms.eval import EvalConfig, evaluate  # noqa: E402
 from hifvla_ms.evaluation.durable import EPISODES_FILE, read_jsonl  # noqa: E402
+from hifvla_ms.evaluation.pipeline import EvalConfig, evaluate  # noqa: E402
 from hifvla_ms.evaluation.ray_shards import ACTOR_PREFIX  # noqa: E402
 from hifvla_ms.evaluation.results import merge_results  # noqa: E402
 

@@ -14,7 +14,8 @@ import torch
 from openpi_tools import openpi_python, run_script, start_script
 from tensordict import NonTensorStack, TensorDict
 
-from hifvla_ms.eval import EvalConfig, evaluate, parse_args
+from hifvla_ms.eval import parse_args
+from hifvla_ms.evaluation.pipeline import EvalConfig, evaluate
 from hifvla_ms.evaluation.server import PolicyServer, ServerLimits
 from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint
 from hifvla_ms.policies.client import RemotePolicy, load_obs_map

@@ -1,83 +1,129 @@
-"""`python -m hifvla_ms.eval`: vectorized evaluation with confidence intervals and chain progress.
+"""The evaluation pipeline: vectorized evaluation with confidence intervals and chain progress.
 
-    python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
-        --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
-        --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
-        [--video K] [--record] [--shard i/k] [--resume | --overwrite] [--max-error-rate 0.2] [--exact-reset]
-        [--obs-map libero|droid|PATH] [--replan-steps K]      # openpi:// servers
-        [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
-    python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
-    python -m hifvla_ms.eval compare DIR_A DIR_B [--metric success|subgoals>=K]
-    python -m hifvla_ms.eval merge DIR... --out DIR [--force]
-
-A task may name a suite variant as `Task-v1:variant` (e.g. `PressButtonsInOrder-v1:no_cue`).
-Every finished episode is appended at once to DIR/episodes.jsonl (fsynced): a killed run loses only
-the episodes that were running, and `--resume` finishes it. An existing DIR needs `--resume` or
-`--overwrite`. Outputs: DIR/results.json (schema in eval/README.md), DIR/report.md, DIR/success.png,
-DIR/videos/*.mp4 (--video), DIR/rollouts/ (--record, the dataset format the viewer opens).
-
-Exit codes: 0 ok; 1 when policy or infrastructure errors ended more than --max-error-rate of the
-episodes (the errors, grouped, are printed and in report.md); 2 for bad input, including a
---policy that cannot be built (it is built once before the run, so this fails at once).
+`evaluate(EvalConfig(...))` is what `python -m hifvla_ms.eval`, the demo, the tests and the
+benchmarks run. A task may name a suite variant as `Task-v1:variant` (e.g.
+`PressButtonsInOrder-v1:no_cue`). Every finished episode is appended at once to DIR/episodes.jsonl
+(fsynced): a killed run loses only the episodes that were running, and `resume` finishes it. An
+existing DIR needs `resume` or `overwrite`. Outputs: DIR/results.json (schema in eval/README.md),
+DIR/report.md, DIR/success.png, DIR/videos/*.mp4 (`video`), DIR/rollouts/ (`record`, the dataset
+format the viewer opens). `EvalConfig`'s `flag(...)` fields are the CLI's flags and the keys of a
+protocol's `[protocol]` table (`eval/*.toml`): their help and defaults are spelled only here.
+`compare`, `rebuild` and `merge_dirs` are the CLI's other subcommands.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
-from hifvla_ms.distributed import add_ray_flags
-from hifvla_ms.evaluation.durable import OutputExistsError, ResumeMismatchError
-from hifvla_ms.evaluation.results import (
-    ERROR_REASONS,
-    ResultsError,
-    compare_results,
-    git_commit,
-    merge_results,
-    versions,
-)
-from hifvla_ms.specs import load_spec, merge_spec_and_flags, resolve_task_key, task_file_stem
+from hifvla_ms.distributed import RayOptions
+from hifvla_ms.evaluation.results import compare_results, git_commit, merge_results, versions
+from hifvla_ms.flags import Backend, Device, flag
+from hifvla_ms.specs import load_spec, resolve_task_key, task_file_stem
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """`i/k` -> (i, k): share i of a k-way split."""
+    try:
+        i, k = (int(x) for x in text.split("/"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--shard must look like i/k (e.g. 0/4), got {text!r}") from exc
+    if not 0 <= i < k:
+        raise argparse.ArgumentTypeError(f"--shard i/k needs 0 <= i < k, got {text!r}")
+    return i, k
 
 
 @dataclass
-class EvalConfig:
-    """One evaluation run; fields mirror the command-line flags and the protocol keys."""
+class EvalConfig(RayOptions):
+    """One evaluation run. The `flag(...)` fields are `python -m hifvla_ms.eval`'s flags and the keys
+    of a protocol's `[protocol]` table."""
 
-    policy: str = "expert"
-    tasks: list[str] = field(default_factory=list)
-    suite: str = "hifvla_suite"
-    episodes_per_task: int = 10
-    num_envs: int = 2
-    backend: str = "auto"
-    device: str = "auto"  # where a checkpoint policy runs: auto | cpu | cuda
-    seed: int = 0
-    out: Path = Path("outputs/eval")
-    video: int = 0
-    record: bool = False
-    shard: tuple[int, int] = (0, 1)
-    image_size: int | None = None
-    warmup_calls: int = 3
-    max_episode_steps: int | None = None  # override the tasks' horizons (smoke runs); None = the suite's
-    history_sweep: list[int] = field(default_factory=list)
-    history_kinds: list[str] = field(default_factory=lambda: ["motion", "frames"])
-    sweep_episodes: int = 2
-    obs_map: str = "libero"  # openpi:// only: eval/openpi_<name>.toml or a path
-    replan_steps: int | None = None  # openpi:// only: actions run per reply (None: all H)
-    max_error_rate: float = 0.2  # the CLI exits 1 above this share of policy/infra errors
-    exact_reset: bool = False  # rebuild the scene per episode (CPU): results independent of num_envs
-    command: str = ""
-    ray: str | None = None  # None: in-process; "local": a local Ray instance; else a cluster address
-    ray_shards: int = 2
-    ray_retries: int = 1
-    resume: bool = False  # skip the episode units already on record in `out`
-    overwrite: bool = False  # replace an earlier evaluation in `out` (deletes only its outputs)
+    policy: str = flag(
+        "expert",
+        help="expert | random | checkpoint path | ws://host:port | openpi://host:port",
+        show=lambda _: "none, give one here or in the protocol",
+    )
+    tasks: list[str] = flag(
+        default_factory=list,
+        name="--task",
+        comma=True,
+        help="task ids, comma-separated (Task-v1 or Task-v1:variant)",
+        show=lambda _: "every task and variant of the suite",
+    )
+    suite: str = flag("hifvla_suite", help="tasks/<suite>.toml or a name: the fixed seeds and variants")
+    episodes_per_task: int = flag(10, help="episodes of each task row")
+    num_envs: int = flag(2, help="envs stepped together")
+    backend: Backend = flag("auto", help="simulator (auto: the GPU where present)")
+    device: Device = flag("auto", help="where a checkpoint runs (auto: CUDA where present)")
+    seed: int = flag(0, help="seed of the policy, and of the episodes of tasks the suite has no seeds for")
+    out: Path = flag(Path("outputs/eval"), help="output folder")
+    video: int = flag(0, help="write a tiled MP4 of the first K episodes per task")
+    record: bool = flag(False, help="save rollouts in the dataset format")
+    shard: tuple[int, int] = flag(
+        (0, 1),
+        parse=parse_shard,
+        help="run share i of k of the episode units",
+        show=lambda v: f"{v[0]}/{v[1]}",
+    )
+    image_size: int | None = flag(None, help="camera image size", show=lambda _: "the policy's")
+    warmup_calls: int = flag(3, help="policy calls before latency is timed")
+    max_episode_steps: int | None = flag(
+        None, help="override the tasks' horizons (smoke runs)", show=lambda _: "the tasks' own"
+    )
+    history_sweep: list[int] = flag(
+        default_factory=list, comma=True, help="e.g. 0,1,2,4,8: latency against history length (checkpoints)"
+    )
+    history_kinds: list[str] = flag(
+        default_factory=lambda: ["motion", "frames"],
+        name="--history-kind",
+        comma=True,
+        choices=("motion", "frames"),
+        help="history kinds of the sweep, comma-separated",
+    )
+    sweep_episodes: int = flag(2, help="episodes of the first task per sweep row")
+    obs_map: str = flag("libero", help="openpi:// only: eval/openpi_<NAME>.toml or a path")
+    replan_steps: int | None = flag(
+        None, help="openpi:// only: actions run per reply", show=lambda _: "all H of the reply"
+    )
+    max_error_rate: float = flag(
+        0.2, help="the CLI exits 1 when policy/infra errors end more than this share of episodes"
+    )
+    exact_reset: bool = flag(
+        False,
+        help="rebuild the PhysX scene per episode (CPU): a seed's result independent of --num-envs and order",
+    )
+    resume: bool = flag(False, help="finish the evaluation in --out: skip the episodes on record")
+    overwrite: bool = flag(False, help="replace the evaluation in --out (deletes its outputs)")
+    command: str = ""  # the command line, recorded in results.json
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)  # a protocol gives a string
+        self.shard = tuple(self.shard)
+
+    def check(self) -> None:
+        """Raise ValueError / FileNotFoundError naming the fix for a run that cannot start; builds
+        nothing (the policy spec and the tasks are only looked up)."""
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other: give one")
+        if self.episodes_per_task < 1 or self.num_envs < 1:
+            raise ValueError("--episodes-per-task and --num-envs must be >= 1")
+        if self.ray is not None and (self.video or self.record):
+            raise ValueError("--video and --record are not supported with --ray yet: run them without --ray")
+        self.check_ray()
+        if self.replan_steps is not None and self.replan_steps < 1:
+            raise ValueError(f"--replan-steps must be >= 1, got {self.replan_steps}")
+        if self.history_sweep and (self.policy in ("expert", "random") or "://" in self.policy):
+            raise ValueError(
+                "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
+            )
+        resolve_tasks(self)
+        policy_factory(self.policy, "", self.seed, self.device, self.obs_map, self.replan_steps)
 
 
 class PolicyLoadError(ValueError):
@@ -376,220 +422,42 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
     )
 
 
-def _parse_shard(text: str) -> tuple[int, int]:
-    try:
-        i, k = (int(x) for x in text.split("/"))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--shard must look like i/k (e.g. 0/4), got {text!r}") from exc
-    if not 0 <= i < k:
-        raise argparse.ArgumentTypeError(f"--shard i/k needs 0 <= i < k, got {text!r}")
-    return i, k
-
-
-def parse_args(argv: list[str]) -> EvalConfig:
-    parser = argparse.ArgumentParser(
-        prog="python -m hifvla_ms.eval",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument(
-        "--policy",
-        default=None,
-        help="expert | random | checkpoint path | ws://host:port | openpi://host:port",
-    )
-    parser.add_argument("--task", help="comma-separated task ids (Task-v1 or Task-v1:variant)")
-    parser.add_argument("--suite", help="tasks/<suite>.toml or a name (default: hifvla_suite)")
-    parser.add_argument(
-        "--protocol", help="eval/<protocol>.toml or a name; its [protocol] table gives defaults"
-    )
-    parser.add_argument("--episodes-per-task", type=int)
-    parser.add_argument("--num-envs", type=int)
-    parser.add_argument("--backend", choices=("auto", "cpu", "gpu"))
-    parser.add_argument(
-        "--device", choices=("auto", "cpu", "cuda"), help="where a checkpoint runs (auto: CUDA where present)"
-    )
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--out", type=Path)
-    parser.add_argument("--image-size", type=int)
-    parser.add_argument("--video", type=int, help="write a tiled MP4 of the first K episodes per task")
-    parser.add_argument(
-        "--record", action="store_true", default=None, help="save rollouts in the dataset format"
-    )
-    parser.add_argument("--shard", type=_parse_shard, help="run share i of k of the episode units")
-    add_ray_flags(parser, "run the shards")
-    parser.add_argument(
-        "--resume", action="store_true", help="finish the evaluation in --out: skip the episodes on record"
-    )
-    parser.add_argument(
-        "--overwrite", action="store_true", help="replace the evaluation in --out (deletes its outputs)"
-    )
-    parser.add_argument(
-        "--history-sweep", help="e.g. 0,1,2,4,8: latency against history length (checkpoints)"
-    )
-    parser.add_argument("--history-kind", help="motion,frames (default both)")
-    parser.add_argument(
-        "--sweep-episodes", type=int, help="episodes of the first task per sweep row (default 2)"
-    )
-    parser.add_argument("--obs-map", help="openpi://: eval/openpi_<NAME>.toml or a path (default libero)")
-    parser.add_argument("--replan-steps", type=int, help="openpi://: actions run per reply (default all)")
-    parser.add_argument(
-        "--max-error-rate",
-        type=float,
-        help="exit 1 when policy/infra errors end more than this share of episodes (default 0.2)",
-    )
-    parser.add_argument(
-        "--exact-reset",
-        action="store_true",
-        default=None,
-        help="rebuild the PhysX scene per episode (CPU): a seed's result independent of --num-envs and order",
-    )
-    args = parser.parse_args(argv)
-    flags = dict(
-        exact_reset=args.exact_reset,
-        policy=args.policy,
-        tasks=args.task.split(",") if args.task else None,
-        suite=args.suite,
-        episodes_per_task=args.episodes_per_task,
-        num_envs=args.num_envs,
-        backend=args.backend,
-        device=args.device,
-        seed=args.seed,
-        out=args.out,
-        video=args.video,
-        record=args.record,
-        shard=args.shard,
-        image_size=args.image_size,
-        history_sweep=[int(h) for h in args.history_sweep.split(",")] if args.history_sweep else None,
-        history_kinds=args.history_kind.split(",") if args.history_kind else None,
-        sweep_episodes=args.sweep_episodes,
-        ray=args.ray,
-        ray_shards=args.ray_shards,
-        ray_retries=args.ray_retries,
-        obs_map=args.obs_map,
-        replan_steps=args.replan_steps,
-        max_error_rate=args.max_error_rate,
-    )
-    values = merge_spec_and_flags(
-        parser, "eval", args.protocol, "protocol", set(EvalConfig.__dataclass_fields__), flags
-    )
-    if not values.get("policy"):
-        parser.error("give --policy expert|random|CKPT|ws://HOST:PORT|openpi://HOST:PORT")
-    values.update(resume=args.resume, overwrite=args.overwrite)
-    if args.resume and args.overwrite:
-        parser.error("--resume and --overwrite contradict each other: give one")
-    cfg = EvalConfig(**values)
-    cfg.out = Path(cfg.out)
-    cfg.command = "python -m hifvla_ms.eval " + shlex.join(argv)
-    if cfg.episodes_per_task < 1 or cfg.num_envs < 1:
-        parser.error("--episodes-per-task and --num-envs must be >= 1")
-    if cfg.ray is not None:
-        if cfg.ray_shards < 1 or cfg.ray_retries < 0:
-            parser.error("--ray-shards must be >= 1 and --ray-retries >= 0")
-        if cfg.video or cfg.record:
-            parser.error("--video and --record are not supported with --ray yet: run them without --ray")
-        from hifvla_ms.distributed import RayUnavailableError, require_ray
-
-        try:
-            require_ray()
-        except RayUnavailableError as exc:
-            parser.error(str(exc))
-    if cfg.replan_steps is not None and cfg.replan_steps < 1:
-        parser.error(f"--replan-steps must be >= 1, got {cfg.replan_steps}")
-    if cfg.history_sweep and (cfg.policy in ("expert", "random") or "://" in cfg.policy):
-        parser.error(
-            "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
+def comparison_table(a: Path, b: Path, metric: str = "success") -> tuple[dict, str]:
+    """(`compare_results` of two evaluation folders, the table the CLI prints)."""
+    cmp = compare_results(a, b, metric=metric)
+    label = "success once" if metric == "success" else metric
+    lines = [
+        f"B = {b} minus A = {a} ({label}, paired on shared seeds)",
+        f"{'task':<34} {'n':>4} {'A':>7} {'B':>7} {'B-A':>7} {'95% CI':>18} {'McNemar p':>10}",
+    ]
+    for task, r in [*cmp["tasks"].items(), ("overall", cmp["overall"])]:
+        ci = f"[{r['diff_ci95'][0]:+.3f}, {r['diff_ci95'][1]:+.3f}]"
+        lines.append(
+            f"{task:<34} {r['episodes']:>4} {r['success_a']:>7.3f} {r['success_b']:>7.3f} "
+            f"{r['diff']:>+7.3f} {ci:>18} {r['mcnemar_p']:>10.4f}"
         )
-    try:
-        resolve_tasks(cfg)
-        # validates the spec; builds nothing yet
-        policy_factory(cfg.policy, "", cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps)
-    except (ValueError, FileNotFoundError) as exc:
-        parser.error(str(exc))
-    return cfg
+    return cmp, "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        if argv[:1] == ["compare"]:
-            p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval compare")
-            p.add_argument("a", type=Path)
-            p.add_argument("b", type=Path)
-            p.add_argument("--out", type=Path, help="also write the comparison as JSON here")
-            p.add_argument(
-                "--metric", default="success", help="success (once) | subgoals>=K (at least K subgoals done)"
-            )
-            a = p.parse_args(argv[1:])
-            cmp = compare_results(a.a, a.b, metric=a.metric)
-            label = "success once" if a.metric == "success" else a.metric
-            print(f"B = {a.b} minus A = {a.a} ({label}, paired on shared seeds)")
-            print(f"{'task':<34} {'n':>4} {'A':>7} {'B':>7} {'B-A':>7} {'95% CI':>18} {'McNemar p':>10}")
-            for task, r in [*cmp["tasks"].items(), ("overall", cmp["overall"])]:
-                ci = f"[{r['diff_ci95'][0]:+.3f}, {r['diff_ci95'][1]:+.3f}]"
-                print(
-                    f"{task:<34} {r['episodes']:>4} {r['success_a']:>7.3f} {r['success_b']:>7.3f} "
-                    f"{r['diff']:>+7.3f} {ci:>18} {r['mcnemar_p']:>10.4f}"
-                )
-            if a.out:
-                a.out.write_text(json.dumps(cmp, indent=2))
-            return 0
-        if argv[:1] == ["report"]:
-            p = argparse.ArgumentParser(
-                prog="python -m hifvla_ms.eval report",
-                description="rebuild results.json, report.md and the plots of DIR from its episode record",
-            )
-            p.add_argument("dir", type=Path)
-            a = p.parse_args(argv[1:])
-            from hifvla_ms.evaluation.durable import write_outputs
+def rebuild(out: Path) -> str:
+    """Rebuild results.json, report.md and the plots of `out` from its episode record; one summary line."""
+    from hifvla_ms.evaluation.durable import write_outputs
 
-            rebuilt = write_outputs(a.dir)
-            inc = rebuilt.get("incomplete")
-            note = f" (incomplete: {inc['on_record']}/{inc['units']}; finish with --resume)" if inc else ""
-            print(f"{rebuilt['overall']['episodes']} episodes{note} -> {a.dir / 'report.md'}")
-            return 0
-        if argv[:1] == ["merge"]:
-            p = argparse.ArgumentParser(prog="python -m hifvla_ms.eval merge")
-            p.add_argument("dirs", type=Path, nargs="+")
-            p.add_argument("--out", type=Path, required=True)
-            p.add_argument(
-                "--force", action="store_true", help="merge shards whose policy/suite/backend/commit differ"
-            )
-            a = p.parse_args(argv[1:])
-            from hifvla_ms.evaluation.report import plot_success, write_report
+    rebuilt = write_outputs(out)
+    inc = rebuilt.get("incomplete")
+    note = f" (incomplete: {inc['on_record']}/{inc['units']}; finish with --resume)" if inc else ""
+    return f"{rebuilt['overall']['episodes']} episodes{note} -> {out / 'report.md'}"
 
-            merged = merge_results(a.dirs, force=a.force)
-            a.out.mkdir(parents=True, exist_ok=True)
-            (a.out / "results.json").write_text(json.dumps(merged, indent=2))
-            plot_success(merged, a.out / "success.png")
-            print(
-                f"merged {len(a.dirs)} shards: {merged['overall']['episodes']} episodes -> {write_report(merged, a.out)}"
-            )
-            return 0
-    except ResultsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    cfg = parse_args(argv)
-    try:
-        results = evaluate(cfg)
-    except (OutputExistsError, ResumeMismatchError, PolicyLoadError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    o = results["overall"]
-    print(
-        f"overall success {o['success_once']:.1%} [{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes"
+
+def merge_dirs(dirs: list[Path], out: Path, force: bool = False) -> str:
+    """Merge the shard folders `dirs` into `out` (results.json, success.png, report.md); one summary
+    line. Shards whose policy/suite/backend/commit differ are refused (`ResultsError`) unless `force`."""
+    from hifvla_ms.evaluation.report import plot_success, write_report
+
+    merged = merge_results(dirs, force=force)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(merged, indent=2))
+    plot_success(merged, out / "success.png")
+    return (
+        f"merged {len(dirs)} shards: {merged['overall']['episodes']} episodes -> {write_report(merged, out)}"
     )
-    for e in o["errors"]:
-        print(f"  {e['count']} episode(s) ended as {e['reason']}: {e['detail']}")
-    print(f"report: {cfg.out / 'report.md'}")
-    if o["error_rate"] > cfg.max_error_rate:
-        print(
-            f"error: {o['error_rate']:.0%} of the episodes ended in {' or '.join(ERROR_REASONS)} "
-            f"(more than --max-error-rate {cfg.max_error_rate:g}); the results are not a measure of the policy",
-            file=sys.stderr,
-        )
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
