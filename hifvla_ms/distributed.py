@@ -67,6 +67,10 @@ class RayOptions:
     ray_shards: int = flag(2, help="number of Ray shards, each --num-envs envs")
     ray_retries: int = flag(1, help="tries of a failed Ray shard after its first")
 
+    def ray_kwargs(self) -> dict:
+        """`address`, `num_shards`, `retries`, as `ray_attempts` and `run_shards` take them."""
+        return dict(address=self.ray, num_shards=self.ray_shards, retries=self.ray_retries)
+
     def check_ray(self) -> None:
         """ValueError for impossible shard counts; `RayUnavailableError` (how to install) without Ray."""
         if self.ray is None:

@@ -28,15 +28,9 @@ CLIS = {
 PIPELINES = ("hifvla_ms.collection", "hifvla_ms.evaluation", "hifvla_ms.training")
 # Below the pipelines: what a pipeline is built from. None of it may import a pipeline or a CLI.
 LIBRARY = ("envs", "experts", "motion", "data", "policies", "viewer", "specs", "distributed", "flags")
-# CLIs with their own flags, built from a config dataclass (`hifvla_ms.flags`).
-FLAG_CLIS = (
-    "hifvla_ms.collect",
-    "hifvla_ms.eval",
-    "hifvla_ms.train",
-    "hifvla_ms.serve",
-    "hifvla_ms.view",
-    "hifvla_ms.demo",
-)
+# CLIs with their own flags, built from a config dataclass (`hifvla_ms.flags`): all but the two
+# subcommand tools, whose few arguments are positional paths.
+FLAG_CLIS = tuple(sorted(CLIS - {"hifvla_ms.data.__main__", "hifvla_ms.envs.__main__"}))
 
 
 def module_name(path: Path) -> str:

@@ -296,11 +296,9 @@ def collect_task(cfg: CollectConfig, task_key: str) -> dict:
                     partial(shard_attempts, cfg, task_key),
                     used,
                     per_node,
-                    address=cfg.ray,
-                    num_shards=cfg.ray_shards,
                     backend=cfg.backend,
                     num_envs=cfg.num_envs,
-                    retries=cfg.ray_retries,
+                    **cfg.ray_kwargs(),
                 )
                 batches = ([record] for record in source)  # a Ray shard's episodes arrive one by one
             for batch in batches:

@@ -414,11 +414,9 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
         ),
         on_episode,
         on_segment,
-        address=cfg.ray,
-        num_shards=cfg.ray_shards,
         backend=cfg.backend,
         num_envs=cfg.num_envs,
-        retries=cfg.ray_retries,
+        **cfg.ray_kwargs(),
     )
 
 
