@@ -138,6 +138,8 @@ def test_served_policy_matches_local_and_dead_server_still_reports(tmp_path):
     strip = [{k: v for k, v in e.items()} for e in local["tasks"][BUTTONS]["per_episode"]]
     assert remote["tasks"][BUTTONS]["per_episode"] == strip
     assert remote["config"]["policy_id"].startswith("ws://")
+    assert remote["config"]["policy_metadata"]["protocol"] == "hifvla-ms/1"  # the server's identity
+    assert local["config"]["policy_metadata"] is None
 
 
 def _free_port() -> int:

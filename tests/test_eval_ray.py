@@ -159,3 +159,4 @@ def test_an_openpi_server_on_ray_gets_the_obs_map_and_replan_steps(local_ray, tm
     assert len(_episodes(results)) == 2
     assert len(requests) == 2 * 2  # 4 steps at 2 actions per reply, 2 episodes
     assert all("observation/exterior_image_1_left" in r["keys"] for r in requests)  # DROID's keys
+    assert results["config"]["policy_metadata"] == {"policy_name": "toy-openpi", "mode": "good"}

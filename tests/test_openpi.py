@@ -203,6 +203,9 @@ def test_evaluator_runs_an_openpi_server(tmp_path):
     assert all(e["reason"] == "timeout" and e["length"] == 6 for e in episodes)
     saved = json.loads((tmp_path / "good" / "results.json").read_text())
     assert saved["config"]["policy_id"] == f"openpi://127.0.0.1:{port}"
+    # Provenance: the server's own metadata is the policy's identity, in results.json and report.md.
+    assert saved["config"]["policy_metadata"] == {"policy_name": "toy-openpi", "mode": "good"}
+    assert '"policy_name": "toy-openpi"' in (tmp_path / "good" / "report.md").read_text()
 
 
 def test_evaluator_queries_its_envs_concurrently(tmp_path):

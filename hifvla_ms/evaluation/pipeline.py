@@ -183,14 +183,16 @@ def policy_for_task(spec: str, seed: int, device: str, obs_map: str, replan_step
     return policy_factory(spec, task_id, seed, device, obs_map, replan_steps)
 
 
-def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str, object] | None:
+def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str, object, dict | None] | None:
     """Build the policy of the first row with episodes to run, before anything is written, so a bad
     `--policy` (a folder that is not a checkpoint, a server that is not there) fails at once with
     the loader's own message (`PolicyLoadError`) instead of as a `policy_error` in every episode.
 
-    Returns (row key, policy) for that row to use (built for the same number of envs `run_task`
-    uses, so a server sees no extra connection), or None when nothing is left to run. With `--ray`
-    the policies are built inside the actors: this one is only a check and is closed at once."""
+    Returns (row key, policy, metadata) for that row to use (built for the same number of envs
+    `run_task` uses, so a server sees no extra connection), or None when nothing is left to run.
+    `metadata` is what a policy server sent on connect (its identity, for `results.json`), else None.
+    With `--ray` the policies are built inside the actors: this one is only a check and is closed at
+    once (policy None)."""
     first = next(((key, task_id) for key, task_id, _, _ in rows if any(kk == key for kk, _ in todo)), None)
     if first is None:
         return None
@@ -200,10 +202,17 @@ def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str,
         policy = policy_factory(cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps)(n)
     except Exception as exc:  # any loader failure: its message is what the user needs to see
         raise PolicyLoadError(f"--policy {cfg.policy!r} cannot be used: {type(exc).__name__}: {exc}") from exc
+    metadata = policy_metadata(policy)
     if cfg.ray is not None:
         _close(policy)
-        return None
-    return key, policy
+        return key, None, metadata
+    return key, policy, metadata
+
+
+def policy_metadata(policy) -> dict | None:
+    """A JSON-safe copy of the metadata a remote policy's server sent (ws:// and openpi://), or None."""
+    meta = getattr(policy, "metadata", None)
+    return json.loads(json.dumps(meta, default=str)) if isinstance(meta, dict) else None
 
 
 def _close(policy) -> None:
@@ -270,6 +279,9 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
     todo = [u for u in units if u not in done]
     first = build_policy_up_front(cfg, rows, todo)  # before anything is written
     config, identity = run_config(cfg, rows, len(units))
+    config["policy_metadata"] = first[2] if first is not None else None  # a server's identity
+    if first is not None and first[1] is None:
+        first = None  # --ray: the check's policy is closed; the actors build their own
     try:
         record = open_record(out, config, identity, resume=cfg.resume, overwrite=cfg.overwrite)
     except BaseException:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -64,6 +65,9 @@ def write_report(results: dict, out_dir: Path) -> Path:
         f"image size {cfg.get('image_size')}, cameras {cfg.get('cameras')}, horizon {cfg.get('horizon')}",
         "",
     ]
+    if cfg.get("policy_metadata"):  # what the policy server said it is (ws:// and openpi://)
+        meta = {k: v for k, v in cfg["policy_metadata"].items() if k != "observation_keys"}
+        lines += [f"policy server metadata: `{json.dumps(meta, sort_keys=True)}`", ""]
     if results.get("incomplete"):
         inc = results["incomplete"]
         lines += [
