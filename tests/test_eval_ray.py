@@ -62,7 +62,8 @@ def _kill_one_shard(no_restart: bool):
 def test_layout_invariance_local_by_hand_and_ray(local_ray, tmp_path):
     """Ray adds no difference of its own: 1 shard equals the in-process run, 2 shards equal the same
     split run by hand with --shard. (Across shard counts physx_cpu itself may move a subgoal step by
-    one: a worker that ran other episodes first drifts slightly, as ManiSkill's maintainers note for its determinism.)"""
+    one: a worker that ran other episodes first drifts slightly, as ManiSkill's maintainers note for
+    its determinism; `--exact-reset` removes that, next test.)"""
     local = evaluate(_cfg(tmp_path / "local"))
     for i in range(2):
         evaluate(_cfg(tmp_path / f"hand{i}", shard=(i, 2)))
@@ -77,6 +78,18 @@ def test_layout_invariance_local_by_hand_and_ray(local_ray, tmp_path):
     assert two["config"]["ray"] == dict(address="local", shards=2, retries=1)
     (node,) = two["throughput"]["per_node"].values()  # one machine: one node, all episodes
     assert node["episodes"] == EPISODES and node["episodes_per_min"] > 0
+
+
+def test_with_exact_reset_results_do_not_depend_on_the_layout(local_ray, tmp_path):
+    """With `--exact-reset` (a fresh PhysX scene per episode) a seed's episode no longer depends on
+    what its worker ran before: in-process on 1 env (4 episodes in a row), on 2 envs, and on Ray with
+    2 shards (2 episodes each) give identical per-episode records, subgoal steps included."""
+    local = evaluate(_cfg(tmp_path / "local", exact_reset=True))
+    wide = evaluate(_cfg(tmp_path / "wide", exact_reset=True, num_envs=2))
+    two = evaluate(_cfg(tmp_path / "ray2", exact_reset=True, ray="local", ray_shards=2))
+    assert [e["seed"] for e in _episodes(local)] == [10000 + i for i in range(EPISODES)]
+    assert _episodes(wide) == _episodes(local)
+    assert _episodes(two) == _episodes(local) and two["overall"] == local["overall"]
 
 
 def test_killed_shard_is_retried_and_the_run_completes(local_ray, tmp_path):
