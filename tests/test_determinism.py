@@ -25,8 +25,17 @@ def test_a_seed_after_two_other_episodes_gives_identical_expert_actions():
     assert np.array_equal(fresh[0], after[-1])  # bit for bit, not close
 
 
-def test_exact_reset_is_refused_on_the_gpu_backend():
+def test_exact_reset_is_refused_on_the_gpu_backend_and_auto_picks_the_cpu(monkeypatch):
+    from hifvla_ms.envs import make_env
     from hifvla_ms.envs.sim import SimConfig, build_maniskill_env
 
     with pytest.raises(ValueError, match="exact_reset needs the CPU backend"):
         build_maniskill_env(SimConfig(task_id=TASK, obs="state", sim_backend="physx_cuda", exact_reset=True))
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)  # as on a GPU machine
+    with pytest.raises(ValueError, match="pass backend 'cpu' or 'auto'"):
+        make_env(TASK, num_envs=1, backend="gpu", obs="state", exact_reset=True)
+    env = make_env(TASK, num_envs=1, backend="auto", obs="state", exact_reset=True)
+    try:
+        assert env.backend == "cpu"
+    finally:
+        env.close()

@@ -274,4 +274,7 @@ def test_record_writes_rollouts_with_predicted_foresight(tiny_checkpoint, tmp_pa
     assert env_info["max_episode_steps"] == 12  # what really ran, not None
     assert env_info["env_kwargs"]["sim_backend"] == "physx_cpu"
     assert env_info["env_kwargs"]["sensor_configs"] == {"width": 64, "height": 64}
+    ran = results["config"]  # results.json says what ran, not what the flags asked for
+    assert (ran["backend"], ran["obs"], ran["image_size"], ran["horizon"]) == ("cpu", "rgb", 64, 12)
+    assert ran["cameras"] == ["base"]
     assert (tmp_path / "rec" / "videos" / f"{BUTTONS}.mp4").stat().st_size > 1000

@@ -228,7 +228,13 @@ def make_env(
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if image_size < 16:
         raise ValueError(f"image_size must be >= 16 px, got {image_size}")
-    chosen = resolve_backend(backend)
+    # exact_reset exists on the CPU backend only (`EXACT_RESET`): `auto` picks it, `gpu` is refused.
+    chosen = "cpu" if exact_reset and backend == "auto" else resolve_backend(backend)
+    if exact_reset and chosen == "gpu":
+        raise ValueError(
+            "exact_reset (--exact-reset) needs the CPU backend: pass backend 'cpu' or 'auto' "
+            "(see hifvla_ms.envs.sim.EXACT_RESET for why the GPU backend cannot offer it)"
+        )
     cfg = SimConfig(
         task_id=task_id,
         obs=obs,

@@ -103,9 +103,11 @@ def build_maniskill_env(cfg: SimConfig):
                 "exact_reset needs the CPU backend (physx_cpu); see hifvla_ms.envs.sim.EXACT_RESET"
             )
         sim_config = dict(kwargs.pop("sim_config", {}))
+        # an explicit `scene_config` in env_kwargs wins (benchmarks/exact_reset.py turns the flag
+        # off to measure the scene rebuild alone)
         sim_config["scene_config"] = {
-            **sim_config.get("scene_config", {}),
             "enable_enhanced_determinism": True,
+            **sim_config.get("scene_config", {}),
         }
         kwargs["sim_config"] = sim_config
     return gym.make(cfg.task_id, **kwargs)
