@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
@@ -136,13 +136,15 @@ class ManiSkillEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
-        bad = ~torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
-        if bad.any():
+        if not torch.isfinite(action).all():
+            bad = ~torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
             raise NonFiniteActionError(
                 f"non-finite action (NaN/inf) for env(s) {bad.nonzero().flatten().tolist()} of {self.task_id}; "
                 "the simulator was not stepped. Sanitise policy outputs before env.step()."
             )
         readout = self.sim.step(action)
+        if isinstance(readout, TensorDictBase):  # the CPU pool: a fresh copy, already in TorchRL's layout
+            return self._with_instructions(readout)
         out = self._to_tensordict(readout)
         reward = out.pop("reward").reshape(self.num_envs, 1)
         terminated = out.pop("terminated").reshape(self.num_envs, 1)
@@ -162,14 +164,30 @@ class ManiSkillEnv(EnvBase):
         self._first_seed = 0 if seed is None else int(seed)
         self._first_reset = True
 
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        # `_step` already returns reward and every done flag as [N, 1]: TorchRL's shape fixes and
+        # done completion would find nothing to do, at ~20 us a step.
+        return next_tensordict_out
+
     def _to_tensordict(self, readout: Readout | TensorDictBase) -> TensorDictBase:
         if isinstance(readout, TensorDictBase):  # the CPU pool hands over a fresh copy, already nested
-            td = readout
-        else:
-            td = TensorDict({}, batch_size=[self.num_envs], device=self.device)
-            for key, value in readout.items():
-                td.set(key if len(key) > 1 else key[0], value)
-        td.set("instruction", NonTensorStack(*self._instructions, batch_size=[self.num_envs]))
+            return self._with_instructions(readout)
+        td = TensorDict({}, batch_size=[self.num_envs], device=self.device)
+        for key, value in readout.items():
+            td.set(key if len(key) > 1 else key[0], value)
+        return self._with_instructions(td)
+
+    def _with_instructions(self, td: TensorDictBase) -> TensorDictBase:
+        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place). Its members
+        # are made on the env's device: a stack of device-less strings would be copied member by
+        # member by `set` (~120 us a step against ~25 us here).
+        dev = self.device
+        stack = NonTensorStack(
+            *[NonTensorData(data=s, batch_size=[], device=dev) for s in self._instructions]
+        )
+        td.set("instruction", stack)
         return td
 
     def close(self, *, raise_if_closed: bool = True) -> None:

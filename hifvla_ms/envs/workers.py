@@ -27,6 +27,7 @@ partial reset by its `"_reset"` mask).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import traceback
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
@@ -106,9 +107,19 @@ class _Rows:
         self.shm.close()
 
 
-def _worker_main(conn: Connection, cfg: SimConfig) -> None:
+def _render_threads(num_envs: int) -> int:
+    """Rasteriser threads per worker: each worker's share of the cores this process may use."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // num_envs)
+
+
+def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int) -> None:
     # One worker = one env; more than one torch thread per worker only oversubscribes the cores.
     torch.set_num_threads(1)
+    # lavapipe (Mesa's CPU Vulkan driver, which renders when there is no GPU) starts one rasteriser
+    # thread per core in every process, so N rendering workers on fewer cores would fight over them;
+    # each gets its share instead. Set before the worker creates its renderer; a value the user set wins.
+    os.environ.setdefault("LP_NUM_THREADS", str(render_threads))
     rows: _Rows | None = None
     try:
         sim = ManiSkillSim(cfg)
@@ -159,7 +170,8 @@ class CpuWorkerPool:
     """`num_envs` worker processes, each with one `physx_cpu` env, sharing one observation block.
 
     `step`/`reset` return a `TensorDict` (batch `[num_envs]`, nested keys as in `sim.py`) freshly
-    copied out of shared memory.
+    copied out of shared memory. Unlike `ManiSkillSim.step`, `step` returns TorchRL's step layout:
+    `reward`, `terminated`, `truncated` and `done` `[num_envs, 1]`.
     """
 
     def __init__(self, cfg: SimConfig, num_envs: int, start_timeout_s: float = 300.0):
@@ -176,7 +188,10 @@ class CpuWorkerPool:
         for i in range(num_envs):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
-                target=_worker_main, args=(child, worker_cfg), daemon=True, name=f"hifvla-env-{i}"
+                target=_worker_main,
+                args=(child, worker_cfg, _render_threads(num_envs)),
+                daemon=True,
+                name=f"hifvla-env-{i}",
             )
             proc.start()
             child.close()
@@ -205,13 +220,20 @@ class CpuWorkerPool:
         self._shm = shared_memory.SharedMemory(create=True, size=_layout_bytes(layout, n, action_dim))
         views, actions = _views(self._shm.buf, layout, n, action_dim)
         self._action = torch.from_numpy(actions)
-        # The template's leaves ARE the shared arrays; outputs are clones of it (see module docstring).
+        # The templates' leaves ARE the shared arrays; outputs are clones of them (see module docstring).
+        leaves = {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()}
+        step_only = {key: leaves.pop(key[0]).view(n, 1) for key in STEP_ONLY_KEYS}
+        self._reset_template = TensorDict(leaves, batch_size=[n], device=self.device)
+        # A step comes out in TorchRL's step layout, so the env adds nothing but the instructions:
+        # reward/terminated/truncated [N, 1] (views of the shared rows) and done [N, 1], which
+        # `step` computes into a driver-side tensor.
+        self._done = torch.zeros(n, 1, dtype=torch.bool)
+        self._terminated, self._truncated = step_only[("terminated",)], step_only[("truncated",)]
         self._template = TensorDict(
-            {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()},
+            {**leaves, **{k[0]: v for k, v in step_only.items()}, "done": self._done},
             batch_size=[n],
             device=self.device,
         )
-        self._reset_template = self._template.exclude(*(k[0] for k in STEP_ONLY_KEYS))
         for i in range(n):
             self._send(i, "attach", (self._shm.name, layout, n, i, action_dim))
         for i in range(n):
@@ -240,6 +262,7 @@ class CpuWorkerPool:
             self._send(i, "step", None)
         for i in range(self.num_envs):
             self._recv(i)
+        torch.logical_or(self._terminated, self._truncated, out=self._done)
         return self._template.clone()
 
     def close(self) -> None:
@@ -257,7 +280,7 @@ class CpuWorkerPool:
         self._procs.clear()
         self._conns.clear()
         if self._shm is not None:
-            self._template = self._reset_template = self._action = None  # drop views before unlinking
+            self._template = self._reset_template = self._action = self._done = None  # drop views first
             self._shm.close()
             self._shm.unlink()
             self._shm = None
