@@ -63,8 +63,11 @@ solver caches). The initial state is the same, but the expert's actions then dri
 `benchmarks/exact_reset.py`: up to 2.6e-3 for PressButtonsInOrder-v1 seed 7 after seeds 3 and 4).
 `exact_reset=True` rebuilds the scene at every reset (ManiSkill's `reconfigure=True`, a new PhysX
 scene) and turns on PhysX's enhanced determinism (`scene_config.enable_enhanced_determinism`);
-with both the difference is exactly 0 (tests/test_determinism.py). Which of the two alone would
-suffice was not measured. Cost: a reset takes ~0.47 s instead of ~7 ms (state obs, 2-core CPU).
+with both the difference is exactly 0 (tests/test_determinism.py). Measured apart (the modes of
+`benchmarks/exact_reset.py`, 3 interleaved repeats): the determinism flag alone leaves the drift
+(2.6e-3), the scene rebuild alone removes it (0): the cause is state the kept scene carries over,
+not solver nondeterminism. The flag stays on (alone it cost nothing measurable). Cost: a reset median ~350 ms
+instead of ~6 ms, env-steps/s x0.71 over those episodes (state obs, shared 2-core CPU).
 CPU backend only: on the GPU all sub-envs share one scene, and ManiSkill documents GPU determinism
 only for the same N and the same whole-scene state; that residual remains.
 """
