@@ -1,9 +1,10 @@
 """`python -m hifvla_ms.eval`: vectorized evaluation with confidence intervals and chain progress.
 
-    python -m hifvla_ms.eval --policy expert|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
+    python -m hifvla_ms.eval --policy expert|expert-memoryless|random|RUN_DIR/ckpt|ws://HOST:PORT|openpi://HOST:PORT
         --task T[,T...] | --suite tasks/<suite>.toml  [--protocol eval/<protocol>.toml]
         --episodes-per-task E --num-envs N --backend auto|cpu|gpu --seed S --out DIR
         [--video K] [--record] [--shard i/k] [--resume | --overwrite] [--max-error-rate 0.2] [--exact-reset]
+        [--latency-mode sync|sim [--latency-ms X]]
         [--obs-map libero|droid|PATH] [--replan-steps K]      # openpi:// servers
         [--ray [ADDRESS] --ray-shards K --ray-retries R]   # shards as Ray actors (hifvla-ms[ray])
     python -m hifvla_ms.eval report DIR    # rebuild results.json/report.md from DIR/episodes.jsonl
@@ -61,7 +62,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
     names = {f.name for f in fields(EvalConfig)}
     values = merge_spec_and_flags(parser, "eval", args.protocol, "protocol", names, given)
     if not values.get("policy"):
-        parser.error("give --policy expert|random|CKPT|ws://HOST:PORT|openpi://HOST:PORT")
+        parser.error("give --policy expert|expert-memoryless|random|CKPT|ws://HOST:PORT|openpi://HOST:PORT")
     cfg = EvalConfig(**{**values, "command": f"{PROG} " + shlex.join(argv)})
     try:
         cfg.check()

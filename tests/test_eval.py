@@ -239,7 +239,14 @@ def test_served_checkpoint_matches_local_checkpoint(tiny_checkpoint):
         )
     finally:
         server.stop()
-    assert [r.to_dict() for r in remote.results] == [r.to_dict() for r in local.results]
+
+    # The local checkpoint predicts motion, so its episodes carry foresight scores; a served policy
+    # exposes no foresight over the wire, so the outcomes are compared without them.
+    def outcome(r):
+        return {k: v for k, v in r.to_dict().items() if k != "foresight"}
+
+    assert [outcome(r) for r in remote.results] == [outcome(r) for r in local.results]
+    assert all(r.foresight["predictions"] > 0 for r in local.results)
     assert all(r.length == 24 and r.reason == "timeout" for r in local.results)
     assert local.timings.motion_calls > 0  # the checkpoint asked for motion history and got it
 

@@ -4,9 +4,11 @@
 steps HiF-VLA trains on, so that the action chunk and the foresight never run past the episode):
 
   rgb/<cam>             uint8 [H, W, 3]        frame t
-  frames/<cam>          uint8 [h, H, W, 3]     frames t-h .. t-1 (frame 0 repeated before the start)
+  frames/<cam>          uint8 [h, H, W, 3]     frames t-h*S .. t-S (frame 0 repeated before the start)
   hindsight/<cam>       float32 [h, 2, G, G]   motion of frames max(1, t-h+1) .. t, first repeated
-                                               at the front, all zeros at t = 0 (`MotionHistory` rule)
+                                               at the front, all zeros at t = 0 (`MotionHistory` rule);
+                                               with `stride` S, the same rule on the codec stream of
+                                               frames S apart ending at t (`hindsight_window_index`)
   foresight/<cam>       float32 [n, 2, G, G]   motion of frames t+1 .. t+n
   actions               float32 [n, A]         actions t .. t+n-1
   state                 float32 [D]            proprioception at t (agent qpos, qvel, tcp pose)
@@ -29,25 +31,14 @@ import torch
 from tensordict import TensorDict
 from torch.utils.data import Dataset
 
+from hifvla_ms.data.motion import episode_motion
 from hifvla_ms.data.state import STATE_KEYS as ENV_STATE_KEYS
 from hifvla_ms.data.state import dataset_path
 from hifvla_ms.data.validate import DatasetError, dataset_files, load_json, open_h5
 from hifvla_ms.envs.registry import task_id_of
-from hifvla_ms.motion import foresight_targets_all
+from hifvla_ms.motion import foresight_targets_all, frame_window_index, hindsight_window_index
 
 STATE_KEYS = tuple(dataset_path(k) for k in ENV_STATE_KEYS)  # the one contract: hifvla_ms.data.state
-
-
-def hindsight_index(t: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """Frame indices [len(t), h] of each step's hindsight window and a mask of rows that are all zero."""
-    j = np.arange(h)[None]
-    frames = np.maximum(t[:, None] - h + 1 + j, 1)
-    return frames, t < 1
-
-
-def frame_history_index(t: np.ndarray, h: int) -> np.ndarray:
-    """Frame indices [len(t), h] of the h frames before each step (frame 0 repeated before the start)."""
-    return np.maximum(t[:, None] - h + np.arange(h)[None], 0)
 
 
 class WindowDataset(Dataset):
@@ -62,9 +53,11 @@ class WindowDataset(Dataset):
         with_frames: bool = True,
         max_episodes: int | None = None,
         allow_motion_mismatch: bool = False,
+        stride: int = 1,
     ):
-        if history < 1 or chunk < 1:
-            raise ValueError(f"history and chunk must be >= 1, got {history}, {chunk}")
+        if history < 1 or chunk < 1 or stride < 1:
+            raise ValueError(f"history, chunk and stride must be >= 1, got {history}, {chunk}, {stride}")
+        self.stride = stride
         paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
         self.history, self.chunk, self.cameras, self.with_frames = history, chunk, tuple(cameras), with_frames
         self.task_ids: list[str] = []
@@ -120,10 +113,16 @@ class WindowDataset(Dataset):
                 instruction = ep.get("instruction") or str(g.attrs.get("instruction", task))
                 if instruction not in self.instructions:
                     self.instructions.append(instruction)
+                rgb = {c: np.asarray(g[f"obs/sensor_data/{c}/rgb"]) for c in self.cameras}
+                motion = {c: np.asarray(g[f"obs/motion/{c}"], np.float32) for c in self.cameras}
+                codec = {c: str(g[f"obs/motion/{c}"].attrs.get("codec", "mpeg4")) for c in self.cameras}
                 self.episodes.append(
                     dict(
-                        rgb={c: np.asarray(g[f"obs/sensor_data/{c}/rgb"]) for c in self.cameras},
-                        motion={c: np.asarray(g[f"obs/motion/{c}"], np.float32) for c in self.cameras},
+                        rgb=rgb,
+                        motion=motion,
+                        streams={
+                            c: self._hindsight_streams(rgb[c], motion[c], codec[c]) for c in self.cameras
+                        },
                         state=np.concatenate(
                             [np.asarray(g[k], np.float32).reshape(len(actions) + 1, -1) for k in STATE_KEYS],
                             axis=1,
@@ -136,6 +135,16 @@ class WindowDataset(Dataset):
                     )
                 )
 
+    def _hindsight_streams(self, rgb: np.ndarray, motion: np.ndarray, codec: str) -> list[np.ndarray]:
+        """Motion of the S codec streams over frames S apart (stream r: frames r, r+S, ...).
+
+        At S = 1 that is the recorded motion itself; otherwise the dataset's codec is run on each
+        subsampled stream (HiF-VLA runs the codec on its sampled video, not a sum of per-step grids).
+        """
+        if self.stride == 1:
+            return [motion]
+        return [episode_motion(rgb[r :: self.stride], codec).astype(np.float32) for r in range(self.stride)]
+
     def __len__(self) -> int:
         return len(self._ep_of)
 
@@ -143,7 +152,7 @@ class WindowDataset(Dataset):
         ep = self.episodes[int(self._ep_of[index])]
         t = int(self._t_of[index])
         h, n = self.history, self.chunk
-        hind_frames, zero = hindsight_index(np.array([t]), h)
+        stream, positions, zero = hindsight_window_index([t], h, self.stride)
         out = TensorDict(
             {
                 "actions": torch.from_numpy(ep["actions"][t : t + n]),
@@ -155,7 +164,7 @@ class WindowDataset(Dataset):
         )
         for cam in self.cameras:
             motion = ep["motion"][cam]
-            hind = motion[hind_frames[0]] * (0.0 if zero[0] else 1.0)
+            hind = ep["streams"][cam][stream[0]][positions[0]] * (0.0 if zero[0] else 1.0)
             out.set(("rgb", cam), torch.from_numpy(ep["rgb"][cam][t]))
             out.set(("hindsight", cam), torch.from_numpy(np.ascontiguousarray(hind)))
             out.set(
@@ -165,7 +174,7 @@ class WindowDataset(Dataset):
             if self.with_frames:
                 out.set(
                     ("frames", cam),
-                    torch.from_numpy(ep["rgb"][cam][frame_history_index(np.array([t]), h)[0]]),
+                    torch.from_numpy(ep["rgb"][cam][frame_window_index([t], h, self.stride)[0]]),
                 )
         return out
 
@@ -183,4 +192,4 @@ def collate_windows(batch: list[TensorDict]) -> TensorDict:
     return torch.stack(batch)
 
 
-__all__ = ["WindowDataset", "collate_windows", "frame_history_index", "hindsight_index"]
+__all__ = ["WindowDataset", "collate_windows"]

@@ -9,7 +9,7 @@ Layout of an evaluation folder `DIR` (`--out`):
   cameras, image size and horizon it really had), per finished `evaluate` call
   (`kind: "session"`: its wall time, episodes and env steps) and per retried Ray shard
   (`kind: "retry"`, with the error).
-- `results.json`, `report.md`, `success.png`, `timings.json`: derived, rebuilt by `write_outputs`
+- `results.json`, `report.md`, `success.png`, `foresight.png`, `timings.json`: derived, rebuilt by `write_outputs`
   from the files above at the end of every run and by `python -m hifvla_ms.eval report DIR`.
 
 Invariants:
@@ -49,6 +49,7 @@ OUTPUT_NAMES = (
     "results.json",
     "report.md",
     "success.png",
+    "foresight.png",
     "timings.json",
     "sweep.json",
     "latency_vs_history.png",
@@ -212,6 +213,7 @@ def task_segment(task: str, timings, episodes: int, node: str | None = None, env
         policy_call_s=list(timings.policy_call_s),
         motion_s=timings.motion_s,
         motion_calls=timings.motion_calls,
+        delay_steps=list(timings.delay_steps),
     )
 
 
@@ -296,6 +298,7 @@ def build_results(out: Path) -> dict:
             sum(s["motion_s"] for s in task_segs),
             sum(s["motion_calls"] for s in task_segs),
             config.get("warmup_calls", 0),
+            [d for s in task_segs for d in s.get("delay_steps", [])],
         ),
         throughput=dict(
             env_steps=steps,
@@ -318,7 +321,7 @@ def build_results(out: Path) -> dict:
 
 def write_outputs(out: Path) -> dict:
     """Rebuild `results.json`, `timings.json`, `success.png` and `report.md` of `out`; return the results."""
-    from hifvla_ms.evaluation.report import plot_latency_sweep, plot_success, write_report
+    from hifvla_ms.evaluation.report import plot_foresight, plot_latency_sweep, plot_success, write_report
 
     out = Path(out)
     results = build_results(out)
@@ -334,6 +337,7 @@ def write_outputs(out: Path) -> dict:
     write_json_atomic(out / "results.json", results)
     if results["tasks"]:
         plot_success(results, out / "success.png")
+        plot_foresight(results, out / "foresight.png")
     if results.get("sweep"):
         plot_latency_sweep(results["sweep"], out / "latency_vs_history.png")
     write_report(results, out)

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from hifvla_ms.distributed import RayOptions
 from hifvla_ms.evaluation.results import compare_results, git_commit, merge_results, versions
 from hifvla_ms.flags import Backend, Device, flag
+from hifvla_ms.policies.registry import BUILTIN_POLICIES
 from hifvla_ms.specs import load_spec, resolve_task_key, task_file_stem
 
 
@@ -98,6 +99,15 @@ class EvalConfig(RayOptions):
         False,
         help="rebuild the PhysX scene per episode (CPU): a seed's result independent of --num-envs and order",
     )
+    latency_mode: str = flag(
+        "sync",
+        choices=("sync", "sim"),
+        help="sync: the sim waits for each policy call; sim: the env keeps acting meanwhile "
+        "(hifvla_ms/evaluation/latency.py)",
+    )
+    latency_ms: float | None = flag(
+        None, help="with --latency-mode sim: a fixed time per query (ms)", show=lambda _: "the measured time"
+    )
     resume: bool = flag(False, help="finish the evaluation in --out: skip the episodes on record")
     overwrite: bool = flag(False, help="replace the evaluation in --out (deletes its outputs)")
     command: str = ""  # the command line, recorded in results.json
@@ -118,7 +128,11 @@ class EvalConfig(RayOptions):
         self.check_ray()
         if self.replan_steps is not None and self.replan_steps < 1:
             raise ValueError(f"--replan-steps must be >= 1, got {self.replan_steps}")
-        if self.history_sweep and (self.policy in ("expert", "random") or "://" in self.policy):
+        if self.latency_ms is not None and (self.latency_mode != "sim" or self.latency_ms < 0):
+            raise ValueError(
+                "--latency-ms needs --latency-mode sim and a value >= 0 (milliseconds per query)"
+            )
+        if self.history_sweep and (self.policy in BUILTIN_POLICIES or "://" in self.policy):
             raise ValueError(
                 "--history-sweep rebuilds a checkpoint's architecture per history length: give --policy CKPT"
             )
@@ -164,12 +178,12 @@ def policy_factory(
     from hifvla_ms.policies.checkpoint import resolve_device
     from hifvla_ms.policies.registry import load_policy
 
-    if "://" not in spec and spec not in ("expert", "random") and not Path(spec).exists():
+    if "://" not in spec and spec not in BUILTIN_POLICIES and not Path(spec).exists():
         raise FileNotFoundError(
             f"--policy {spec!r}: not 'expert', 'random', a ws:// or openpi:// URL or an existing checkpoint path"
         )
-    kwargs = {"seed": seed} if spec in ("expert", "random") else {}
-    if "://" not in spec and spec not in ("expert", "random"):
+    kwargs = {"seed": seed} if spec in BUILTIN_POLICIES else {}
+    if "://" not in spec and spec not in BUILTIN_POLICIES:
         kwargs["device"] = resolve_device(device)
     if spec.startswith("openpi://"):
         from hifvla_ms.policies.client import load_obs_map
@@ -221,8 +235,13 @@ def _close(policy) -> None:
         close()
 
 
+def control_hz(suite: str) -> float:
+    """The suite's control rate ([suite] control_freq_hz), which `--latency-mode sim` steps at."""
+    return float(load_spec("tasks", suite).get("suite", {}).get("control_freq_hz", 20))
+
+
 def policy_id(spec: str) -> str:
-    return spec if spec in ("expert", "random") or "://" in spec else f"checkpoint:{Path(spec).resolve()}"
+    return spec if spec in BUILTIN_POLICIES or "://" in spec else f"checkpoint:{Path(spec).resolve()}"
 
 
 def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
@@ -245,6 +264,8 @@ def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
         max_episode_steps=cfg.max_episode_steps,
         exact_reset=cfg.exact_reset,
         warmup_calls=cfg.warmup_calls,
+        latency_mode=cfg.latency_mode,
+        latency_ms=cfg.latency_ms,
         units=units,
         ray=dict(address=cfg.ray, shards=cfg.ray_shards, retries=cfg.ray_retries) if cfg.ray else None,
         versions=versions(),
@@ -253,6 +274,8 @@ def run_config(cfg: EvalConfig, rows: list, units: int) -> tuple[dict, dict]:
     identity = {key: config[key] for key in IDENTITY_KEYS}
     if cfg.exact_reset:  # changes the trajectories; only when on, so older records still resume
         identity["exact_reset"] = True
+    if cfg.latency_mode != "sync":  # the same: only sim latency changes the trajectories
+        identity.update(latency_mode=cfg.latency_mode, latency_ms=cfg.latency_ms)
     return config, identity
 
 
@@ -297,6 +320,9 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
         file=sys.stderr,
     )
     env_steps, episodes = 0, 0
+    latency_kwargs = dict(
+        latency_mode=cfg.latency_mode, latency_ms=cfg.latency_ms, control_hz=control_hz(cfg.suite)
+    )
     t0 = time.perf_counter()
     successes = 0
 
@@ -317,7 +343,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
 
     try:
         if cfg.ray is not None:
-            _evaluate_on_ray(cfg, rows, todo, on_episode, on_segment)
+            _evaluate_on_ray(cfg, rows, todo, on_episode, on_segment, latency_kwargs)
         in_process = rows if cfg.ray is None else []  # with --ray the shards ran every row
         for key, task_id, kwargs, seeds in in_process:
             mine = [(idx, seeds[idx]) for kk, idx in todo if kk == key]
@@ -342,6 +368,7 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
                 max_episode_steps=cfg.max_episode_steps,
                 on_episode=lambda res, key=key: on_episode(key, res),
                 exact_reset=cfg.exact_reset,
+                **latency_kwargs,
             )
             on_segment(task_segment(key, run.timings, len(run.results), env=run.env_info))
             if run.video_frames:
@@ -392,12 +419,16 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             cfg.backend,
             cfg.warmup_calls,
             cfg.device,
+            control_hz=control_hz(cfg.suite),
+            max_episode_steps=cfg.max_episode_steps,
         )
         write_json_atomic(out / "sweep.json", sweep)
     return write_outputs(out)
 
 
-def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_segment) -> None:
+def _evaluate_on_ray(
+    cfg: EvalConfig, rows: list, todo: list, on_episode, on_segment, latency_kwargs: dict
+) -> None:
     """The units in `todo` as `cfg.ray_shards` Ray actors (`hifvla_ms.evaluation.ray_shards`)."""
     from functools import partial
 
@@ -423,6 +454,7 @@ def _evaluate_on_ray(cfg: EvalConfig, rows: list, todo: list, on_episode, on_seg
             warmup_calls=cfg.warmup_calls,
             max_episode_steps=cfg.max_episode_steps,
             exact_reset=cfg.exact_reset,
+            **latency_kwargs,
         ),
         on_episode,
         on_segment,
@@ -462,12 +494,13 @@ def rebuild(out: Path) -> str:
 def merge_dirs(dirs: list[Path], out: Path, force: bool = False) -> str:
     """Merge the shard folders `dirs` into `out` (results.json, success.png, report.md); one summary
     line. Shards whose policy/suite/backend/commit differ are refused (`ResultsError`) unless `force`."""
-    from hifvla_ms.evaluation.report import plot_success, write_report
+    from hifvla_ms.evaluation.report import plot_foresight, plot_success, write_report
 
     merged = merge_results(dirs, force=force)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(merged, indent=2))
     plot_success(merged, out / "success.png")
+    plot_foresight(merged, out / "foresight.png")
     return (
         f"merged {len(dirs)} shards: {merged['overall']['episodes']} episodes -> {write_report(merged, out)}"
     )

@@ -35,6 +35,37 @@ def plot_success(results: dict, path: Path) -> Path:
     return path
 
 
+def plot_foresight(results: dict, path: Path) -> Path | None:
+    """Per task: foresight end-point error and cosine on moving blocks, bars pooled, dots per episode."""
+    tasks = [t for t, v in results["tasks"].items() if v.get("foresight")]
+    if not tasks:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(max(6, 2.4 * len(tasks)), 3.6))
+    for ax, key, label in (
+        (axes[0], "epe_moving_px", "end-point error, moving blocks (px)"),
+        (axes[1], "cos_moving", "cosine similarity, moving blocks"),
+    ):
+        pooled = [results["tasks"][t]["foresight"].get(key) for t in tasks]
+        ax.bar(range(len(tasks)), [v if v is not None else 0.0 for v in pooled], color="#55A868", alpha=0.7)
+        for i, t in enumerate(tasks):
+            vals = [
+                e["foresight"][key]
+                for e in results["tasks"][t]["per_episode"]
+                if e.get("foresight", {}).get(key) is not None
+            ]
+            ax.plot([i] * len(vals), vals, "k.", markersize=3)
+        ax.set_xticks(
+            range(len(tasks)), [t.replace("-v1", "") for t in tasks], rotation=20, ha="right", fontsize=8
+        )
+        ax.set_ylabel(label, fontsize=8)
+    axes[1].set_ylim(-1.05, 1.05)
+    fig.suptitle(f"foresight quality: {results['config'].get('policy_id', '')}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_latency_sweep(sweep: list[dict], path: Path) -> Path:
     """Policy latency (p50, with p95 as a band) against history length, one line per history kind."""
     fig, ax = plt.subplots(figsize=(5, 3.6))
@@ -111,25 +142,49 @@ def write_report(results: dict, out_dir: Path) -> Path:
             f"- node `{node}`: {n['episodes']} episodes, {n['env_steps']} env steps, "
             f"{n['episodes_per_min']} episodes/min over {n['wall_s']} s with work running"
         )
+    foresight = {t: v["foresight"] for t, v in results["tasks"].items() if v.get("foresight")}
+    if foresight:
+        lines += [
+            "",
+            "## Foresight quality",
+            "",
+            "Predicted future motion against the codec motion of the n frames that followed each query.",
+            "",
+            "| task | predictions | EPE moving (px) | EPE all (px) | cosine moving |",
+            "|---|---|---|---|---|",
+        ]
+        for task, f in foresight.items():
+            epe = "-" if f["epe_moving_px"] is None else f"{f['epe_moving_px']:.3f}"
+            cos = "-" if f["cos_moving"] is None else f"{f['cos_moving']:.3f}"
+            lines.append(f"| {task} | {f['predictions']} | {epe} | {f['epe_all_px']:.3f} | {cos} |")
+        lines += ["", "![foresight](foresight.png)"]
     if results.get("sweep"):
         lines += [
             "",
             "## History sweep",
             "",
-            "| kind | h | model | p50 ms | p95 ms | ratio to h=0 | motion ms/step | ratio incl. motion | success |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| kind | h | model | p50 ms | p95 ms | ratio to h=0 | motion ms/step | ratio incl. motion | success "
+            "| success under sim latency (delay steps) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in results["sweep"]:
             succ = "-" if r.get("success") is None else _pct(r["success"])
+            sim = (
+                "-"
+                if r.get("success_sim_latency") is None
+                else f"{_pct(r['success_sim_latency'])} ({r['sim_delay_steps']})"
+            )
             lines.append(
                 f"| {r['kind']} | {r['h']} | {r['model']} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | "
-                f"{r['ratio_to_h0']:.2f}x | {r['motion_ms']:.3f} | {r['ratio_with_motion']:.2f}x | {succ} |"
+                f"{r['ratio_to_h0']:.2f}x | {r['motion_ms']:.3f} | {r['ratio_with_motion']:.2f}x | {succ} | {sim} |"
             )
         lines += [
             "",
             "Success is reported only for the row with the checkpoint's own trained configuration; the other rows "
             "use fresh weights of the same size (latency does not depend on the weights). `ratio incl. motion` adds "
-            "the streaming motion extracted between two queries (chunk steps) to both sides.",
+            "the streaming motion extracted between two queries (chunk steps) to both sides. `success under sim "
+            "latency` runs the trained checkpoint with every query taking that row's p50 (`--latency-mode sim`): what "
+            "that history's latency costs in success.",
             "",
             "![latency](latency_vs_history.png)",
         ]

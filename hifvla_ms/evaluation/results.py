@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hifvla_ms.evaluation.foresight import pool_foresight
 from hifvla_ms.evaluation.stats import (
     chain_rates,
     mcnemar_exact_p,
@@ -42,6 +43,7 @@ def summarize(episodes: list[dict], num_subgoals: int | None = None) -> dict:
     lo, hi = wilson_interval(succ, n)
     failures = Counter(e["reason"] for e in episodes if e["reason"] != "success")
     errors = Counter((e["reason"], e.get("detail", "")) for e in episodes if e["reason"] in ERROR_REASONS)
+    foresight = pool_foresight([e.get("foresight") or {} for e in episodes])
     return dict(
         episodes=n,
         success_once=round(succ / n, 6) if n else 0.0,
@@ -56,6 +58,7 @@ def summarize(episodes: list[dict], num_subgoals: int | None = None) -> dict:
         errors=[
             dict(reason=r, detail=d, count=c) for (r, d), c in sorted(errors.items(), key=lambda x: -x[1])
         ],
+        **({"foresight": foresight} if foresight else {}),
     )
 
 
@@ -107,12 +110,24 @@ def mismatched_config(docs: list[dict]) -> dict[str, list]:
     }
 
 
-def latency_section(policy_call_s: list[float], motion_s: float, motion_calls: int, warmup: int) -> dict:
-    return dict(
+def latency_section(
+    policy_call_s: list[float],
+    motion_s: float,
+    motion_calls: int,
+    warmup: int,
+    delay_steps: list[int] | None = None,
+) -> dict:
+    """Latency figures; `delay_steps` (sim latency mode) adds the control steps each query took."""
+    section = dict(
         **percentiles_ms(policy_call_s),
         warmup_calls=warmup,
         motion_ms=round(motion_s / motion_calls * 1000, 4) if motion_calls else 0.0,
     )
+    if delay_steps:
+        section["sim_delay_steps"] = dict(
+            median=float(np.median(delay_steps)), max=int(max(delay_steps)), queries=len(delay_steps)
+        )
+    return section
 
 
 def load_results(run_dir: Path) -> dict:

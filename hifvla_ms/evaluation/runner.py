@@ -25,6 +25,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
+from hifvla_ms.evaluation.foresight import ForesightScorer
 from hifvla_ms.policies.base import BatchedPolicy
 from hifvla_ms.policies.history import HistorySupplier
 
@@ -44,6 +45,7 @@ class EpisodeResult:
     reason: str = "timeout"  # success | timeout | policy_error | a task fail reason (wrong_order, ...)
     detail: str = ""  # e.g. the policy error message
     instruction: str = ""
+    foresight: dict = field(default_factory=dict)  # foresight scores (policies that predict motion)
 
     def to_dict(self) -> dict:
         """The `per_episode` entry; `success` repeats `success_once` for consumers that expect it
@@ -63,6 +65,7 @@ class TaskTimings:
     motion_calls: int = 0
     env_steps: int = 0
     wall_s: float = 0.0
+    delay_steps: list[int] = field(default_factory=list)  # per query, `--latency-mode sim` only
 
 
 @dataclass
@@ -98,8 +101,15 @@ def run_task(
     max_episode_steps: int | None = None,
     on_episode: Callable[[EpisodeResult], None] | None = None,
     exact_reset: bool = False,
+    latency_mode: str = "sync",
+    latency_ms: float | None = None,
+    control_hz: float | None = None,
 ) -> TaskRun:
-    """Evaluate `units` [(seed_index, seed)] of `task_id` with a policy built by `make_policy(n)`."""
+    """Evaluate `units` [(seed_index, seed)] of `task_id` with a policy built by `make_policy(n)`.
+
+    `latency_mode="sim"` runs the policy under simulated latency at `control_hz` (the measured
+    time of each query, or a fixed `latency_ms`; see `hifvla_ms.evaluation.latency`).
+    """
     from hifvla_ms.envs import make_env
     from hifvla_ms.evaluation.video import annotate_frame
 
@@ -117,6 +127,7 @@ def run_task(
             if on_episode is not None:
                 on_episode(res)
         return TaskRun(results=failed, timings=TaskTimings(), video_frames={}, records=[])
+    policy = _with_latency(policy, latency_mode, latency_ms, control_hz)
     req = policy.requirements
     cams = tuple(cameras or req.cameras)
     need_rgb = req.obs == "rgb" or bool(video_indices) or record
@@ -143,6 +154,7 @@ def run_task(
         max_episode_steps=env.max_episode_steps,
     )
     history = HistorySupplier(req, n)
+    scorer = ForesightScorer.for_policy(policy, n)
     timings = TaskTimings()
     queue = deque(units)
     slots: list[EpisodeResult | None] = [None] * n
@@ -180,6 +192,8 @@ def run_task(
             res.reason, res.detail = reason, detail
         elif res.success_once:
             res.reason = "success"
+        if scorer is not None:
+            res.foresight = scorer.episode_summary(i)
         results.append(res)
         slots[i] = None
         if record and builders[i].started:  # ended without a final transition: nothing to save
@@ -192,6 +206,8 @@ def run_task(
         td = start(list(range(n)), None)
         while any(s is not None for s in slots):
             history.update(td)
+            if scorer is not None:
+                scorer.observe(td)
             active = torch.tensor([s is not None for s in slots])
             t0 = time.perf_counter()
             try:
@@ -201,6 +217,8 @@ def run_task(
                     finish(int(i), "policy_error", f"{type(exc).__name__}: {exc}")
                 td.set("action", torch.zeros(n, *env.action_spec.shape[1:], device=env.device))
             else:
+                if scorer is not None:
+                    scorer.predicted(policy)
                 if policy.last_query_count:
                     calls += 1
                     if calls > warmup_calls:
@@ -284,6 +302,7 @@ def run_task(
         timings.motion_s = history.motion_s
         timings.motion_calls = history.motion_calls
         timings.wall_s = time.perf_counter() - t_start
+        timings.delay_steps = list(getattr(policy, "delays", []))
         env.close()
         close = getattr(policy, "close", None)
         if callable(close):
@@ -317,6 +336,21 @@ def _flags_on_cpu(nxt: TensorDict) -> dict[str, np.ndarray]:
         out[key] = packed[:, col : col + width] if key == "subgoals" else packed[:, col]
         col += width
     return out
+
+
+def _with_latency(policy: BatchedPolicy, mode: str, latency_ms: float | None, control_hz: float | None):
+    """`policy` itself (sync) or wrapped in `SimulatedLatency` (sim)."""
+    from hifvla_ms.evaluation.latency import LATENCY_MODES, SimulatedLatency
+
+    if mode not in LATENCY_MODES:
+        raise ValueError(f"latency_mode must be one of {LATENCY_MODES}, got {mode!r}")
+    if mode == "sync":
+        if latency_ms is not None:
+            raise ValueError("latency_ms only applies to latency_mode='sim'")
+        return policy
+    if control_hz is None:
+        raise ValueError("latency_mode='sim' needs control_hz (the suite's control_freq_hz)")
+    return SimulatedLatency(policy, control_hz=control_hz, latency_ms=latency_ms)
 
 
 def _bad_actions(action, n: int, dim: int) -> torch.Tensor:

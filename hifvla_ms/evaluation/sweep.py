@@ -12,6 +12,11 @@ Latency is per batched chunk call over the run's N envs (`p50_ms`, `p95_ms`), af
 `motion_ms` is the streaming motion extraction per env step, counted separately; `ratio_to_h0`
 compares inference alone, `ratio_with_motion` adds the motion extracted between two queries
 (chunk steps) to both sides.
+
+`success_sim_latency` (when the sweep knows the control rate) is what each row's latency costs:
+the checkpoint's own trained policy, run under `--latency-mode sim` with every query taking that
+row's measured `p50_ms` (`sim_delay_steps` control steps), on the same episodes. A history whose
+inference is slow shows here as lost success even though its own weights are untrained.
 """
 
 from __future__ import annotations
@@ -59,10 +64,16 @@ def run_sweep(
     backend: str,
     warmup_calls: int,
     device: str = "cpu",
+    control_hz: float | None = None,
+    max_episode_steps: int | None = None,
 ) -> list[dict]:
-    """Evaluate every history variant on `episodes` episodes of one task row; return the sweep rows."""
+    """Evaluate every history variant on `episodes` episodes of one task row; return the sweep rows.
+
+    With `control_hz`, each row also gets `success_sim_latency` (module docstring).
+    """
+    from hifvla_ms.evaluation.latency import delay_steps
     from hifvla_ms.evaluation.runner import run_task
-    from hifvla_ms.policies.checkpoint import CheckpointPolicy
+    from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint, resolve_device
 
     key, task_id, kwargs, seeds = task_row
     units = list(enumerate(seeds[:episodes]))
@@ -76,6 +87,7 @@ def run_sweep(
             backend=backend,
             env_kwargs=kwargs,
             warmup_calls=warmup_calls,
+            max_episode_steps=max_episode_steps,
         )
         lat = percentiles_ms(run.timings.policy_call_s)
         motion_ms = (
@@ -98,6 +110,24 @@ def run_sweep(
                 success=success,
             )
         )
+    if control_hz is not None:
+        trained_model = load_checkpoint(checkpoint, resolve_device(device))
+        for r in rows:
+            run = run_task(
+                task_id,
+                units,
+                lambda n: CheckpointPolicy(trained_model, n),
+                num_envs,
+                backend=backend,
+                env_kwargs=kwargs,
+                warmup_calls=warmup_calls,
+                latency_mode="sim",
+                latency_ms=r["p50_ms"],
+                control_hz=control_hz,
+                max_episode_steps=max_episode_steps,
+            )
+            r["sim_delay_steps"] = delay_steps(r["p50_ms"] / 1000, control_hz)
+            r["success_sim_latency"] = sum(x.success_once for x in run.results) / len(run.results)
     for kind in kinds:
         mine = [r for r in rows if r["kind"] == kind]
         h0 = next((r for r in mine if r["h"] == 0), mine[0])

@@ -22,12 +22,23 @@ for _m in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
 
 
 def make_expert(
-    task_id: str, num_envs: int, device: str | torch.device = "cpu", noise_std: float = 0.0, seed: int = 0
+    task_id: str,
+    num_envs: int,
+    device: str | torch.device = "cpu",
+    noise_std: float = 0.0,
+    seed: int = 0,
+    memoryless: bool = False,
 ) -> ScriptedExpert:
-    """Build the registered expert for ``task_id`` (KeyError naming the known ids otherwise)."""
+    """Build the registered expert for ``task_id`` (KeyError naming the known ids otherwise).
+
+    ``memoryless=True``: the expert sees only what the current frame reveals (see
+    ``ScriptedExpert.memoryless_view``), for the memory certificate.
+    """
     if task_id not in EXPERTS:
         raise KeyError(f"no expert for {task_id!r}; known: {sorted(EXPERTS)}")
-    return EXPERTS[task_id](num_envs=num_envs, device=device, noise_std=noise_std, seed=seed)
+    return EXPERTS[task_id](
+        num_envs=num_envs, device=device, noise_std=noise_std, seed=seed, memoryless=memoryless
+    )
 
 
 __all__ = ["EXPERTS", "ScriptedExpert", "make_expert", "register_expert"]

@@ -16,6 +16,14 @@ How to subclass (one module per task in this package; it is discovered, no other
    ``gripper_action(closed)``; advance phases with ``self.advance(mask, next_phase)`` when a
    phase's exit condition holds (e.g. ``reached(...)``) so ``self.phase_steps`` restarts.
 3. Optionally extend ``reset(env_idx)`` to clear per-env memory (call super).
+4. If the task latches a fact that a single frame does not show (a button that sprang back, a
+   cube under a bowl), override ``memoryless_view(priv)``: the same dict with every such fact
+   replaced by its best guess from the current frame. ``memoryless=True`` feeds that view to
+   ``_act`` at every step; the expert must then also re-derive its own task-level memory (which
+   button comes next, which stage of the chain it is in) from the view whenever it plans, and
+   act on that guess (re-press, restart the chain, search). It keeps only its motor phase inside
+   one primitive (hover-press-lift, grasp-carry-release), as a reactive controller would.
+   The memory certificate (``benchmarks/memory_certificate.py``) runs both modes.
 
 The base adds optional Gaussian action noise from a seeded ``torch.Generator`` (same seed, same
 trajectory) and clips to [-1, 1].
@@ -119,11 +127,21 @@ class ScriptedExpert:
     ROT_GAIN: ClassVar[float] = 1.0
     MAX_POS_STEP_M: ClassVar[float] = 0.03  # per-step translation cap; keeps contacts gentle
     MAX_ROT_STEP_RAD: ClassVar[float] = 0.1
+    # True when the expert reads nothing a single frame hides, so its memoryless view is `priv`
+    # itself; otherwise `memoryless_view` must be implemented (a new expert is never silently
+    # "memoryless" while it reads a hidden fact, which would void the memory certificate).
+    READS_ONLY_CURRENT_FRAME: ClassVar[bool] = False
 
     def __init__(
-        self, num_envs: int, device: str | torch.device = "cpu", noise_std: float = 0.0, seed: int = 0
+        self,
+        num_envs: int,
+        device: str | torch.device = "cpu",
+        noise_std: float = 0.0,
+        seed: int = 0,
+        memoryless: bool = False,
     ):
         self.num_envs = num_envs
+        self.memoryless = memoryless
         self.device = torch.device(device)
         self.noise_std = noise_std
         self.generator = torch.Generator(device=self.device)
@@ -140,6 +158,8 @@ class ScriptedExpert:
     def act(self, priv: dict[str, torch.Tensor]) -> torch.Tensor:
         """Actions [N, 7] float32 in [-1, 1] for the current privileged state."""
         priv = {k: v.to(self.device) for k, v in priv.items()}
+        if self.memoryless:
+            priv = self.memoryless_view(priv)
         action = self._act(priv).float()
         self.phase_steps += 1
         if self.noise_std > 0:
@@ -150,6 +170,19 @@ class ScriptedExpert:
 
     def _act(self, priv: dict[str, torch.Tensor]) -> torch.Tensor:
         raise NotImplementedError
+
+    def memoryless_view(self, priv: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``priv`` as one current frame shows it (latched-but-invisible facts as best guesses).
+
+        The default is ``priv`` itself for experts that declare ``READS_ONLY_CURRENT_FRAME``.
+        """
+        if not self.READS_ONLY_CURRENT_FRAME:
+            raise NotImplementedError(
+                f"{type(self).__name__} has no memoryless view: implement memoryless_view (replace what a "
+                "single frame hides by its best guess) or set READS_ONLY_CURRENT_FRAME = True if it reads "
+                "nothing hidden"
+            )
+        return priv
 
     def advance(self, mask: torch.Tensor, next_phase: int | torch.Tensor) -> None:
         """Move envs in ``mask`` to ``next_phase`` and restart their phase step counter."""

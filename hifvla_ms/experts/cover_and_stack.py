@@ -16,6 +16,13 @@ class CoverAndStackExpert(PickPlaceExpert):
 
     Reads ``tcp_pose``, ``gripper_width``, ``subgoals`` [N, 2], ``cube_pose``, ``cover_bowl_pose``
     and ``stack_bowl_pose`` (each [N, 7]), ``knob_top_z`` and ``bowl_stack_offset`` ([N, 1]).
+
+    Memoryless: a frame shows the bowls but not a covered cube. The best guess from one frame is
+    that a cube out of sight lies under the cover bowl standing rim down on the table (under the
+    stack bowl the episode would already have failed), so the latched subgoals are replaced by the
+    conditions of the current state (``subgoals_now``: "the cover bowl rests rim down over the
+    cube", "the stack bowl rests on it"), and a hidden cube's position by the cover bowl's axis.
+    The expert plans every move from that guess.
     """
 
     TASK_ID = "CoverAndStack-v1"
@@ -42,3 +49,11 @@ class CoverAndStackExpert(PickPlaceExpert):
         goal = goal + torch.tensor([0.0, 0.0, self.RELEASE_HEIGHT_M], device=self.device)
         yaw = torch.zeros_like(move, dtype=torch.float32)  # the knob is round: any yaw grasps it
         return bowl, grasp, yaw, goal
+
+    def memoryless_view(self, priv: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``subgoals`` as the current state shows them, a hidden cube guessed under the cover bowl."""
+        now = priv["subgoals_now"]
+        hidden = now[:, 0] > 0.5  # the cover bowl stands rim down over the cube: it is out of sight
+        cube, cover = priv["cube_pose"], priv["cover_bowl_pose"]
+        guess = torch.cat([cover[:, :2], cube[:, 2:]], dim=1)  # on the table, on the bowl's axis
+        return {**priv, "subgoals": now, "cube_pose": torch.where(hidden[:, None], guess, cube)}

@@ -16,7 +16,13 @@ class PlaceBlocksExpert(PickPlaceExpert):
 
     Reads ``tcp_pose``, ``gripper_width``, ``block_pose`` [N, 7B], ``plate_pos`` [N, 3B] and
     ``block_on_plate`` [N, B] and ``block_rest_height`` [N, 1]; B (2 or 3) is read from the shapes.
+
+    Memoryless: nothing to forget. Every block and plate is in view, ``block_on_plate`` is the
+    current state (not a latch) and the expert re-plans from it before every move, so the default
+    ``memoryless_view`` (``priv`` itself) is exact.
     """
+
+    READS_ONLY_CURRENT_FRAME = True
 
     TASK_ID = "PlaceBlocksOnPlates-v1"
     CARRY_Z_M = 0.12  # a held block's bottom clears the other blocks (4 cm tall) by ~6 cm

@@ -19,6 +19,14 @@ class StowDrawerExpert(ScriptedExpert):
     ``open_dir``; the push puts the closed fingers in front of the bar and drives it back. A lost
     cube (gripper closes on nothing) sends the machine back to the cube; a stalled pull or push
     restarts that stage.
+
+    Memoryless: the phase machine's order is memory (after the place it "knows" the cube is in).
+    Instead, at the start of every stage (``HOOK_ABOVE``, ``CUBE_ABOVE``, ``PUSH_ABOVE``, ``DONE``)
+    the stage is re-chosen from the frame: cube in the tray -> push shut (or done when shut);
+    else drawer open -> fetch the cube; else open the drawer (restart the chain). A cube out of
+    sight in this scene can only be in the drawer, so the frame's best guess for a hidden cube
+    is "inside", which is where it is: the view is ``priv`` itself (``cube_in_tray`` is the
+    current state, not a latch).
     """
 
     TASK_ID = "StowCubeInDrawer-v1"
@@ -119,6 +127,8 @@ class StowDrawerExpert(ScriptedExpert):
         ]
         for condition, next_phase in transitions:
             self.advance(condition, next_phase)
+        if self.memoryless:
+            self._replan_stage(priv)
 
         target = self._select(targets)
         yaw = torch.where(
@@ -131,6 +141,18 @@ class StowDrawerExpert(ScriptedExpert):
         open_gripper = self._in(self.CUBE_ABOVE, self.CUBE_DOWN, self.RELEASE, self.PLACE_UP)
         holding_phase = self._in(self.GRASP, self.LIFT, self.TO_DRAWER, self.PLACE_DOWN)
         return torch.cat([arm, gripper_action(holding_phase | ~open_gripper)], dim=1)
+
+    def _replan_stage(self, priv: dict[str, torch.Tensor]) -> None:
+        """Memoryless: re-choose the stage from the current frame at each stage start."""
+        opening = priv["drawer_opening"][:, 0]
+        inside = priv["cube_in_tray"][:, 0] > 0.5
+        stage = torch.where(
+            inside,
+            torch.where(opening < self.SHUT_TARGET_M, self.DONE, self.PUSH_ABOVE),
+            torch.where(opening > self.OPEN_TARGET_M - 0.02, self.CUBE_ABOVE, self.HOOK_ABOVE),
+        )
+        starting = self._in(self.HOOK_ABOVE, self.CUBE_ABOVE, self.PUSH_ABOVE, self.DONE)
+        self.advance(starting & (stage != self.phase), stage)
 
     def _in(self, *phases: int) -> torch.Tensor:
         return torch.isin(self.phase, torch.tensor(phases, device=self.device))

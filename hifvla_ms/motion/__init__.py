@@ -8,7 +8,13 @@ with HiF-VLA's mean/std unless ``normalize=False``; see `hifvla_ms.motion.codec`
 
 from .blockmatch import BlockMatchMotion
 from .constants import BLOCK, DEFAULT_CODEC, DEFAULT_FPS, MV_MEAN, MV_STD
-from .history import MotionHistory, foresight_targets, foresight_targets_all
+from .history import (
+    MotionHistory,
+    foresight_targets,
+    foresight_targets_all,
+    frame_window_index,
+    hindsight_window_index,
+)
 from .normalize import standardize, to_pixels
 from .overlay import draw_motion_arrows
 from .sources import MOTION_SOURCES, MotionSource, make_motion_source, register_motion_source
@@ -47,6 +53,8 @@ __all__ = [
     "extract_video",
     "foresight_targets",
     "foresight_targets_all",
+    "frame_window_index",
+    "hindsight_window_index",
     "grid_shape",
     "make_motion_source",
     "motion_vectors_to_grid",

@@ -8,6 +8,12 @@ is the I-frame, its grid is all zeros and it is never part of a window. HiF-VLA'
   front while fewer than h exist; all zeros at t = 0;
 - foresight at step t: grids of frames t+1 .. t+n. HiF-VLA drops the steps where t+n runs past the
   episode, so we raise instead of inventing padding.
+
+History stride S (`hindsight_window_index`, the one rule the training loader and the evaluation
+supplier share): the window at step t is taken on the stream of frames S apart that ends at t
+(frames t mod S, t mod S + S, ..., t), with the codec run on that subsampled stream, as HiF-VLA
+runs it on its sampled video. The rule above then applies at that stream's position k = t // S,
+so h grids span h*S steps (h = 8, S = 12: 96 steps at 20 Hz). S = 1 is the rule above.
 """
 
 from __future__ import annotations
@@ -18,6 +24,30 @@ import numpy as np
 import torch
 
 from ._utils import env_indices
+
+
+def hindsight_window_index(t: Any, h: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each step's hindsight window comes from (module docstring), for steps ``t`` [L].
+
+    Returns ``(stream [L], positions [L, h], zero [L])``: the window of step t is the grids at
+    ``positions`` of the codec stream over frames ``stream, stream + S, ...`` (``stream = t % S``),
+    and all zeros where ``zero`` (position 0, the stream's I-frame).
+    """
+    if h < 1 or stride < 1:
+        raise ValueError(f"history h and stride must be >= 1, got h={h}, stride={stride}")
+    t = np.asarray(t, dtype=np.int64).reshape(-1)
+    k = t // stride
+    positions = np.maximum(k[:, None] - h + 1 + np.arange(h)[None], 1)
+    return t % stride, positions, k < 1
+
+
+def frame_window_index(t: Any, h: int, stride: int = 1) -> np.ndarray:
+    """Frame indices [L, h] of the frame-stack window: frames t - h*S .. t - S, S apart, clamped to
+    frame 0 before the start (frames 0 repeated, the same as at S = 1)."""
+    if h < 1 or stride < 1:
+        raise ValueError(f"history h and stride must be >= 1, got h={h}, stride={stride}")
+    t = np.asarray(t, dtype=np.int64).reshape(-1)
+    return np.maximum(t[:, None] - (h - np.arange(h)[None]) * stride, 0)
 
 
 class MotionHistory:

@@ -32,6 +32,7 @@ class PolicyRequirements:
     image_size: int = 256
     history: HistoryKind = "none"
     history_length: int = 0
+    history_stride: int = 1  # S: the window's grids/frames are S steps apart (motion/history.py)
     chunk: int = 1
     privileged: bool = False  # scripted experts read privileged task state
     motion_source: str = "mpeg4"  # how history="motion" is computed: mpeg4 | h264 | blockmatch
@@ -63,6 +64,7 @@ class BatchedPolicy(TensorDictModuleBase):
         self.register_buffer("_chunk", torch.zeros(num_envs, n, action_dim), persistent=False)
         self.register_buffer("_cursor", torch.full((num_envs,), n, dtype=torch.long), persistent=False)
         self.last_query_count = 0
+        self.last_queried = torch.zeros(num_envs, dtype=torch.bool)  # envs that got a new chunk this step
 
     # -- to implement ------------------------------------------------------------------------------
     def predict_chunk(self, td: TensorDictBase, env_idx: torch.Tensor) -> torch.Tensor:
@@ -87,6 +89,8 @@ class BatchedPolicy(TensorDictModuleBase):
             self.reset(starts.nonzero().squeeze(-1))
         need = (self._cursor >= self.requirements.chunk).nonzero().squeeze(-1)
         self.last_query_count = int(need.numel())  # the evaluator times only calls that queried
+        self.last_queried = torch.zeros(self.num_envs, dtype=torch.bool)
+        self.last_queried[need.cpu()] = True
         if need.numel():
             self._chunk[need] = self.predict_chunk(td, need).to(self._chunk)
             self._cursor[need] = 0

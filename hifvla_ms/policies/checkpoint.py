@@ -218,6 +218,7 @@ def requirements_of(config: HifConfig) -> PolicyRequirements:
         image_size=config.image_size,
         history=config.history_kind,
         history_length=config.history if config.history_kind != "none" else 0,
+        history_stride=config.history_stride,
         chunk=config.chunk,
         motion_source=config.motion_source,
     )
@@ -300,6 +301,11 @@ class CheckpointPolicy(BatchedPolicy):
     ) -> CheckpointPolicy:
         path = resolve_checkpoint_dir(path)
         return cls(load_checkpoint(path, device), num_envs, policy_id=f"ckpt:{path}")
+
+    @property
+    def predicts_foresight(self) -> bool:
+        """Whether the model predicts future motion (the evaluator then scores it)."""
+        return not self.model.config.no_foresight
 
     @property
     def last_foresight(self) -> torch.Tensor:

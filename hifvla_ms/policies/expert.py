@@ -10,7 +10,11 @@ from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
 
 
 class ExpertPolicy(BatchedPolicy):
-    """Closed-loop scripted expert of `task_id` for N envs; `noise_std` > 0 gives diverse demos."""
+    """Closed-loop scripted expert of `task_id` for N envs; `noise_std` > 0 gives diverse demos.
+
+    `memoryless=True` is the expert that sees only what the current frame reveals (policy name
+    "expert-memoryless"; see `ScriptedExpert.memoryless_view`).
+    """
 
     requirements = PolicyRequirements(obs="state", chunk=1, privileged=True)
 
@@ -21,11 +25,15 @@ class ExpertPolicy(BatchedPolicy):
         noise_std: float = 0.0,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        memoryless: bool = False,
     ):
         super().__init__(num_envs=num_envs, action_dim=7)
         self.task_id = task_id
-        self.policy_id = f"expert:{task_id}" + (f":noise{noise_std:g}" if noise_std else "")
-        self.expert = make_expert(task_id, num_envs=num_envs, device=device, noise_std=noise_std, seed=seed)
+        name = "expert-memoryless" if memoryless else "expert"
+        self.policy_id = f"{name}:{task_id}" + (f":noise{noise_std:g}" if noise_std else "")
+        self.expert = make_expert(
+            task_id, num_envs=num_envs, device=device, noise_std=noise_std, seed=seed, memoryless=memoryless
+        )
         self.in_keys = ["privileged", ("info", "elapsed_steps")]
 
     def reset_envs(self, env_idx: torch.Tensor) -> None:

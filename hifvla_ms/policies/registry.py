@@ -1,6 +1,7 @@
 """`load_policy(spec, num_envs, task_id)`: one string names any policy the collector or evaluator runs.
 
 "expert"                 the scripted expert of `task_id` (kwargs: noise_std, seed, device)
+"expert-memoryless"      the same expert seeing only what the current frame reveals (memory certificate)
 "random"                 uniform random actions (kwargs: seed)
 <path>                   a checkpoint folder, a training run folder (uses RUN/ckpt) or a file in one
 ws:// or wss://          a remote policy server (`python -m hifvla_ms.serve`), as `RemotePolicy`
@@ -16,6 +17,8 @@ from pathlib import Path
 from hifvla_ms.policies.base import BatchedPolicy
 
 PolicyFactory = Callable[..., BatchedPolicy]
+BUILTIN_EXPERTS: tuple[str, ...] = ("expert", "expert-memoryless")
+BUILTIN_POLICIES: tuple[str, ...] = (*BUILTIN_EXPERTS, "random")
 
 
 def _remote(spec: str, num_envs: int, task_id: str | None = None, **kw) -> BatchedPolicy:
@@ -49,12 +52,12 @@ def load_policy(spec: str, num_envs: int, task_id: str | None = None, **kw) -> B
                 "evaluator, which registers one with hifvla_ms.policies.registry.register_policy_scheme"
             )
         return _SCHEMES[scheme](spec, num_envs=num_envs, task_id=task_id, **kw)
-    if spec == "expert":
+    if spec in BUILTIN_EXPERTS:
         if task_id is None:
-            raise ValueError("load_policy('expert') needs task_id (the expert is per task)")
+            raise ValueError(f"load_policy({spec!r}) needs task_id (the expert is per task)")
         from hifvla_ms.policies.expert import ExpertPolicy
 
-        return ExpertPolicy(task_id, num_envs=num_envs, **kw)
+        return ExpertPolicy(task_id, num_envs=num_envs, memoryless=spec == "expert-memoryless", **kw)
     if spec == "random":
         from hifvla_ms.policies.random import RandomPolicy
 
@@ -64,7 +67,7 @@ def load_policy(spec: str, num_envs: int, task_id: str | None = None, **kw) -> B
 
         return CheckpointPolicy.from_checkpoint(spec, num_envs=num_envs, **kw)
     raise ValueError(
-        f"unknown policy {spec!r}: use 'expert', 'random', a checkpoint folder or file, "
+        f"unknown policy {spec!r}: use one of {', '.join(BUILTIN_POLICIES)}, a checkpoint folder or file, "
         f"or a URL with a registered scheme ({sorted(_SCHEMES) or 'none registered'})"
     )
 
@@ -76,7 +79,7 @@ def policy_builder(spec: str, task_id: str | None = None, **kw) -> Callable[[int
     network is only read at inference) instead of reading the checkpoint from disk again.
     """
     spec = str(spec)
-    if "://" in spec or spec in ("expert", "random") or not Path(spec).exists():
+    if "://" in spec or spec in BUILTIN_POLICIES or not Path(spec).exists():
         return lambda n: load_policy(spec, num_envs=n, task_id=task_id, **kw)
     from hifvla_ms.policies.checkpoint import CheckpointPolicy, load_checkpoint, resolve_checkpoint_dir
 
@@ -85,4 +88,4 @@ def policy_builder(spec: str, task_id: str | None = None, **kw) -> Callable[[int
     return lambda n: CheckpointPolicy(model, n, policy_id=f"ckpt:{path}")
 
 
-__all__ = ["load_policy", "policy_builder", "register_policy_scheme"]
+__all__ = ["BUILTIN_EXPERTS", "BUILTIN_POLICIES", "load_policy", "policy_builder", "register_policy_scheme"]

@@ -63,6 +63,7 @@ class TrainConfig:
     out: Path = flag(Path("outputs/train"), help="run folder", required=True)
     model: str = flag("hif", help="registered policy type", choices=PolicyConfig.choices)
     history: int = flag(8, help="history length h (motion grids or stacked frames)")
+    history_stride: int = flag(1, help="S: history grids/frames S steps apart (a window spans h*S steps)")
     chunk: int = flag(8, help="actions predicted per step (action chunk)")
     cameras: list[str] | None = flag(
         None, help="cameras the policy sees, comma-separated", comma=True, show=lambda _: "base"
@@ -118,6 +119,10 @@ class TrainConfig:
             from hifvla_ms.specs import resolve_task_key
 
             resolve_task_key(self.task)  # UnknownTaskError (a ValueError) lists the known ids
+        if self.history_stride < 1:
+            raise ValueError(
+                f"--history-stride must be >= 1 (1: consecutive frames), got {self.history_stride}"
+            )
         resolve_device(self.device)
 
 
@@ -128,6 +133,7 @@ def make_dataset(cfg: TrainConfig):
     return WindowDataset(
         [Path(p) for p in cfg.data],
         history=max(cfg.history, 1),  # the loader needs >= 1; markov / h=0 ignore it
+        stride=cfg.history_stride,
         chunk=cfg.chunk,
         cameras=cams,
         with_frames=PolicyConfig.get_choice_class(cfg.model).HISTORY_KIND == "frames",
@@ -143,6 +149,7 @@ def build_model(cfg: TrainConfig, dataset) -> HifPolicyModel:
         stats,
         model=cfg.model,
         history=cfg.history,
+        history_stride=cfg.history_stride,
         chunk=cfg.chunk,
         cameras=cfg.cameras,
         no_foresight=cfg.no_foresight,

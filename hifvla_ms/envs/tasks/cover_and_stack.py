@@ -193,7 +193,9 @@ class CoverAndStackEnv(SubgoalTask):
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
         """``cube_pose``, ``cover_bowl_pose``, ``stack_bowl_pose``: [N, 7] (p, wxyz q), bowls by role;
         geometry: ``knob_top_z`` [N, 1] (knob top above a bowl's origin, m) and ``bowl_stack_offset``
-        [N, 1] (a bowl resting on another sits this high above the lower bowl's origin, m)."""
+        [N, 1] (a bowl resting on another sits this high above the lower bowl's origin, m);
+        ``subgoals_now`` [N, 2]: the subgoal conditions in the current state, not latched (what one
+        frame shows, for the memoryless expert)."""
         cover, stack = self._bowl_roles()
         ones = torch.ones((self.num_envs, 1), device=self.device)
         return dict(
@@ -202,6 +204,7 @@ class CoverAndStackEnv(SubgoalTask):
             stack_bowl_pose=stack,
             knob_top_z=ones * self.knob_top_z,
             bowl_stack_offset=ones * self.bowl_stack_offset,
+            subgoals_now=self._subgoal_conditions(),
         )
 
     def _instruction_fields(self) -> list[dict[str, str]]:

@@ -185,8 +185,13 @@ class PressButtonsInOrderEnv(SubgoalTask):
 
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
         """``button_pos`` [N, 9] cap-top rest positions (red, green, blue), ``button_depth`` [N, 3]
-        (m), ``order`` [N, 3] (colour index per rank), ``pressed`` [N, 3] (per colour)."""
+        (m), ``order`` [N, 3] (colour index per rank), ``pressed`` [N, 3] (per colour);
+        ``press_threshold`` and ``latch_depth`` [N, 1] (m): the cap travel that registers a press and
+        the depth a latched cap rests at (whatever the cue)."""
+        ones = torch.ones(self.num_envs, 1, device=self.device)
         return dict(
+            press_threshold=ones * self.PRESS_THRESHOLD_M,
+            latch_depth=ones * self.LATCH_DEPTH_M,
             button_pos=self._cap_top_positions().reshape(self.num_envs, 9),
             button_depth=self._button_depth(),
             order=self.order,

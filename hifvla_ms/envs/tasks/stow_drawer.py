@@ -207,7 +207,8 @@ class StowCubeInDrawerEnv(SubgoalTask):
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
         """``handle_pos`` [N, 3] bar centre, ``open_dir`` [N, 3] unit pull direction,
         ``drawer_opening`` [N, 1] (m), ``place_pos`` [N, 3] tray floor point just inside the front
-        panel, ``cube_pose`` [N, 7], ``cabinet_yaw`` [N, 1] (rad), ``cube_half_size`` [N, 1] (m)."""
+        panel, ``cube_pose`` [N, 7], ``cabinet_yaw`` [N, 1] (rad), ``cube_half_size`` [N, 1] (m),
+        ``cube_in_tray`` [N, 1] (0/1, the cube within the tray now, released or not)."""
         q = self.cabinet.pose.q
         yaw = 2 * torch.atan2(q[:, 3], q[:, 0])
         open_dir = torch.stack([-torch.cos(yaw), -torch.sin(yaw), torch.zeros_like(yaw)], dim=1)
@@ -220,6 +221,7 @@ class StowCubeInDrawerEnv(SubgoalTask):
             cube_pose=self.cube.pose.raw_pose,
             cabinet_yaw=yaw[:, None],
             cube_half_size=torch.full((self.num_envs, 1), self.CUBE_HALF_SIZE_M, device=self.device),
+            cube_in_tray=self._cube_inside()[:, None],
         )
 
     def _subgoal_progress(self) -> torch.Tensor:

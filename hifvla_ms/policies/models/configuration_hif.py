@@ -129,6 +129,7 @@ class HifConfig(PolicyConfig):
     cameras: tuple[str, ...] = ("base",)
     image_size: int = 128  # px, square RGB
     history: int = 8  # h: motion grids (hif) or past frames (framestack); ignored by markov
+    history_stride: int = 1  # S: grids/frames S steps apart, a window spans h*S steps (motion/history.py)
     chunk: int = 8  # n: actions per query, and foresight steps
     action_dim: int = 7
     state_dim: int = STATE_DIM  # agent qpos + qvel + tcp pose (hifvla_ms.data.state)
@@ -163,6 +164,10 @@ class HifConfig(PolicyConfig):
             raise ValueError(f"dim ({self.dim}) must split into {self.heads} heads of even width (RoPE)")
         if self.history < 0 or self.chunk < 1:
             raise ValueError(f"history must be >= 0 and chunk >= 1, got {self.history}, {self.chunk}")
+        if self.history_stride < 1:
+            raise ValueError(
+                f"history_stride must be >= 1 (1: consecutive frames), got {self.history_stride}"
+            )
         if self.history_at_input and self.model != "hif":
             raise ValueError("history_at_input only applies to model='hif' (the others take no motion)")
 
