@@ -370,8 +370,8 @@ def test_strided_history_training_and_inference_windows_agree(tmp_path):
     # The trainer passes the stride to the loader and into the model config the policy runs with.
     from hifvla_ms.policies.checkpoint import requirements_of
     from hifvla_ms.policies.models import HifConfig
-    from hifvla_ms.train import TrainConfig, build_model, make_dataset
     from hifvla_ms.train import parse_args as train_args
+    from hifvla_ms.training.pipeline import TrainConfig, build_model, make_dataset
 
     tcfg = TrainConfig(data=[tmp_path / "rec" / "rollouts"], history=h, history_stride=stride, chunk=2)
     assert make_dataset(tcfg).stride == stride
