@@ -180,7 +180,8 @@ def policy_factory(
 
     if "://" not in spec and spec not in BUILTIN_POLICIES and not Path(spec).exists():
         raise FileNotFoundError(
-            f"--policy {spec!r}: not 'expert', 'random', a ws:// or openpi:// URL or an existing checkpoint path"
+            f"--policy {spec!r}: not one of {', '.join(BUILTIN_POLICIES)}, a ws:// or openpi:// URL or an "
+            "existing checkpoint path"
         )
     kwargs = {"seed": seed} if spec in BUILTIN_POLICIES else {}
     if "://" not in spec and spec not in BUILTIN_POLICIES:
