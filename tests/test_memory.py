@@ -486,3 +486,43 @@ def test_an_expert_without_a_memoryless_view_is_refused():
     with pytest.raises(NotImplementedError, match="READS_ONLY_CURRENT_FRAME"):
         Hidden(num_envs=1, memoryless=True).act({"tcp_pose": torch.zeros(1, 7)})
     assert Hidden(num_envs=1).act({"tcp_pose": torch.zeros(1, 7)}).shape == (1, 7)  # with memory: fine
+
+
+def _pose(x: float, y: float, z: float) -> list[float]:
+    return [x, y, z, 1.0, 0.0, 0.0, 0.0]
+
+
+def test_shell_game_memoryless_view_guesses_a_cup_and_reads_lifted_from_the_frame():
+    expert = make_expert("ShellGame-v1", num_envs=3, memoryless=True)
+    # env 0: all cups down, the cube under the cup at y=+0.15: the frame shows three like cups.
+    # env 1: the cup at y=+0.15 is raised (in the hand), the cube still hidden under another cup.
+    # env 2: the cube's cup stands 14 cm aside after the lift: the cube is in view, lifted done.
+    cups = torch.tensor(
+        [
+            [*_pose(0.0, 0.15, 0.001), *_pose(0.0, -0.15, 0.001), *_pose(0.0, 0.0, 0.001)],
+            [*_pose(0.0, -0.15, 0.001), *_pose(0.0, 0.0, 0.001), *_pose(0.0, 0.15, 0.1)],
+            [*_pose(0.0, -0.15, 0.001), *_pose(-0.14, 0.0, 0.001), *_pose(0.0, 0.15, 0.001)],
+        ]
+    )
+    target = torch.tensor([_pose(0.0, 0.15, 0.001), _pose(0.0, -0.15, 0.001), _pose(-0.14, 0.0, 0.001)])
+    cube = torch.tensor([_pose(0.0, 0.15, 0.02), _pose(0.0, -0.15, 0.02), _pose(0.0, 0.0, 0.02)])
+    priv = dict(
+        cup_poses=cups,
+        target_cup_pose=target,
+        cube_pose=cube,
+        cube_hidden=torch.tensor([[1.0], [1.0], [0.0]]),
+        cube_uncovered=torch.tensor([[0.0], [0.0], [1.0]]),
+        script_steps_left=torch.zeros(3, 1),
+        cube_half_size=torch.full((3, 1), 0.02),
+        subgoals=torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]),  # the latch, which the view replaces
+    )
+    view = expert.memoryless_view(priv)
+    assert view["target_cup_pose"][0, :3].tolist() == pytest.approx([0.0, 0.0, 0.001])  # the middle cup
+    assert view["target_cup_pose"][1, :3].tolist() == pytest.approx([0.0, 0.15, 0.1])  # the raised cup
+    assert torch.equal(view["target_cup_pose"][2], target[2])  # a visible cube: its cup is known
+    assert view["cube_pose"][0, :3].tolist() == pytest.approx([0.0, 0.0, 0.02])  # under the guess
+    assert torch.equal(view["cube_pose"][2], cube[2])
+    assert view["subgoals"].tolist() == [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
+    # While the task still shuffles, nothing counts as lifted, whatever the frame shows.
+    shuffling = expert.memoryless_view({**priv, "script_steps_left": torch.ones(3, 1)})
+    assert shuffling["subgoals"][:, 0].tolist() == [0.0, 0.0, 0.0]

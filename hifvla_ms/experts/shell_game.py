@@ -19,6 +19,13 @@ class ShellGameExpert(PickPlaceExpert):
     Reads ``tcp_pose``, ``gripper_width``, ``subgoals`` [N, 2], ``target_cup_pose`` and ``cube_pose``
     [N, 7], ``script_steps_left``, ``knob_top_z`` and ``cube_half_size`` [N, 1]. The privileged ``target_cup_pose`` is
     what a policy has to infer from the shuffle it saw.
+
+    Memoryless (``memoryless_view``): while the cube is hidden (``cube_hidden``), a frame shows
+    three identical cups. The best single-frame guess is the cup in the hand if one is raised, else
+    the middle cup by y (the cube is equally likely under each after the shuffle, so any fixed
+    choice is as good). ``target_cup_pose`` and ``cube_pose`` become that guess, and ``lifted_cup``
+    becomes what the frame shows (``cube_uncovered`` after the shuffle). A wrong guess lifts the
+    wrong cup and the episode fails (``wrong_object``): about a third of the episodes succeed.
     """
 
     TASK_ID = "ShellGame-v1"
@@ -33,6 +40,25 @@ class ShellGameExpert(PickPlaceExpert):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.aside = torch.zeros((self.num_envs, 3), device=self.device)
+
+    def memoryless_view(self, priv: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The cup over the cube, the cube and ``lifted_cup`` as one frame shows them (class docstring)."""
+        n = priv["cup_poses"].shape[0]
+        rows = torch.arange(n, device=self.device)
+        cups = priv["cup_poses"].reshape(n, 3, 7)
+        raised = cups[..., 2] > 2 * priv["cube_half_size"]  # a cup off the table: the one in the hand
+        middle = cups[..., 1].argsort(dim=1)[:, 1]
+        guess = cups[rows, torch.where(raised.any(dim=1), raised.float().argmax(dim=1), middle)]
+        hidden = priv["cube_hidden"][:, 0] > 0.5
+        cube = priv["cube_pose"]
+        cube_guess = torch.cat([guess[:, :2], priv["cube_half_size"], cube[:, 3:]], dim=1)
+        lifted = (priv["cube_uncovered"][:, 0] > 0.5) & (priv["script_steps_left"][:, 0] <= 0)
+        return {
+            **priv,
+            "target_cup_pose": torch.where(hidden[:, None], guess, priv["target_cup_pose"]),
+            "cube_pose": torch.where(hidden[:, None], cube_guess, cube),
+            "subgoals": torch.stack([lifted.float(), priv["subgoals"][:, 1].float()], dim=1),
+        }
 
     def _select_move(self, priv: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.where(priv["subgoals"][:, 0] > 0.5, -1, 0).long()

@@ -255,8 +255,14 @@ class ShellGameEnv(SubgoalTask):
     def _task_privileged_state(self) -> dict[str, torch.Tensor]:
         """``cube_pose`` and ``target_cup_pose`` (the cup over the cube) [N, 7], ``cup_poses`` [N, 21],
         ``script_steps_left`` [N, 1] (steps the task still moves the cups), ``knob_top_z`` [N, 1] (knob
-        top above a cup's origin, m), ``cube_half_size`` [N, 1] (m)."""
+        top above a cup's origin, m), ``cube_half_size`` [N, 1] (m); what one frame shows of the cube,
+        for the memoryless expert: ``cube_hidden`` [N, 1] (0/1: the cup over the cube stands on it,
+        rim below the cube's top face, so no camera sees the cube) and ``cube_uncovered`` [N, 1] (0/1:
+        that cup stands off the cube in xy, or its rim is above ``LIFTED_Z_M``: the frame shows the
+        cup lifted off the cube, the non-latched form of the ``lifted_cup`` condition)."""
         left = self.script_steps - self.script_t
+        cup = self._target_cup_pose()
+        over = torch.linalg.norm(cup[:, :2] - self.cube.pose.p[:, :2], dim=1) < self.CUP.rim_radius_m
         return dict(
             cube_pose=self.cube.pose.raw_pose,
             target_cup_pose=self._target_cup_pose(),
@@ -264,6 +270,8 @@ class ShellGameEnv(SubgoalTask):
             script_steps_left=left.float()[:, None],
             knob_top_z=torch.full((self.num_envs, 1), self.knob_top_z, device=self.device),
             cube_half_size=torch.full((self.num_envs, 1), self.CUBE_HALF_SIZE_M, device=self.device),
+            cube_hidden=(over & (cup[:, 2] < 2 * self.CUBE_HALF_SIZE_M))[:, None].float(),
+            cube_uncovered=(~over | (cup[:, 2] > self.LIFTED_Z_M))[:, None].float(),
         )
 
     # ------------------------------------------------------------------ rewards
