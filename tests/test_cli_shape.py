@@ -31,6 +31,7 @@ LIBRARY = ("envs", "experts", "motion", "data", "policies", "viewer", "specs", "
 # CLIs with their own flags, built from a config dataclass (`hifvla_ms.flags`): all but the two
 # subcommand tools, whose few arguments are positional paths.
 FLAG_CLIS = tuple(sorted(CLIS - {"hifvla_ms.data.__main__", "hifvla_ms.envs.__main__"}))
+TOOL_CLIS = ("hifvla_ms.data.__main__", "hifvla_ms.envs.__main__")  # subcommand tools: plain argparse
 
 
 def module_name(path: Path) -> str:
@@ -88,12 +89,20 @@ def test_the_library_never_imports_a_pipeline():
     assert not bad, f"upward imports (policies/ must not import evaluation/, ...): {bad}"
 
 
-@pytest.mark.parametrize("cli", FLAG_CLIS)
+def flag_actions(parser: argparse.ArgumentParser):
+    """Every optional flag of a parser and of its subcommands."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from flag_actions(sub)
+        elif not isinstance(action, argparse._HelpAction) and action.option_strings:
+            yield action
+
+
+@pytest.mark.parametrize("cli", FLAG_CLIS + TOOL_CLIS)
 def test_every_flag_has_help_that_shows_its_default(cli):
     parser = importlib.import_module(cli).build_parser()
-    for action in parser._actions:
-        if isinstance(action, argparse._HelpAction) or not action.option_strings:
-            continue
+    for action in flag_actions(parser):
         assert action.help and ("(default: " in action.help or "(required)" in action.help), (
             f"{cli} {action.option_strings[0]}: help must say what it does and its default, got {action.help!r}"
         )

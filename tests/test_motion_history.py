@@ -84,3 +84,32 @@ def test_foresight_targets() -> None:
     for t in range(7):
         assert torch.equal(every[t], foresight_targets(motion, t, 3))
     np.testing.assert_array_equal(foresight_targets_all(motion.numpy(), 3), every.numpy())
+
+
+@pytest.mark.parametrize(("h", "stride"), [(1, 1), (3, 2), (4, 5), (2, 12)])
+def test_strided_streaming_window_equals_the_loaders_index_rule(h: int, stride: int) -> None:
+    """Streamed with partial resets, every env's window is what `hindsight_window_index` picks from
+    its whole recorded streams (what the training loader does with a recorded episode)."""
+    from hifvla_ms.motion import hindsight_window_index
+
+    n = 3
+    hist = MotionHistory(n, h, G, stride=stride)
+    pushed: list[list[torch.Tensor]] = [[] for _ in range(n)]  # per env: grid of frame t at [t]
+    for step in range(4 * h * stride + 7):
+        if step in (h * stride + 1, 3 * h * stride):  # env 1 resets twice, env 2 once
+            hist.reset([1] if step == h * stride + 1 else [1, 2])
+            pushed[1] = []
+            if step == 3 * h * stride:
+                pushed[2] = []
+        assert hist.next_stream.tolist() == [len(p) % stride for p in pushed]
+        grids = torch.stack([_grid(e, 1000 * e + step) for e in range(n)])
+        hist.push(grids)
+        for e in range(n):
+            pushed[e].append(grids[e])
+        out = hist.get()
+        for e in range(n):
+            t = len(pushed[e]) - 1
+            stream, positions, zero = hindsight_window_index([t], h, stride)
+            frames = stream[0] + stride * positions[0]  # the stream's positions as frame indices
+            want = torch.zeros(h, 2, G, G) if zero[0] else torch.stack([pushed[e][f] for f in frames])
+            assert torch.equal(out[e], want), f"env {e} at t={t} (h={h}, S={stride})"

@@ -57,7 +57,7 @@ def test_checkpoint_stores_the_source_and_evaluation_uses_it(datasets, tmp_path)
     supplier = HistorySupplier(req, num_envs=1)
     td = _obs(sliding_frames(0)[0], elapsed=0)
     supplier.update(td)
-    assert supplier._streams["base"].name == "blockmatch"
+    assert supplier._sources["base"].name == "blockmatch"
 
     # Over the websocket: the served checkpoint's source reaches a remote client's history.
     from hifvla_ms.evaluation.server import PolicyServer

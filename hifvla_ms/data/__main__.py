@@ -19,7 +19,8 @@ from pathlib import Path
 from hifvla_ms.data.validate import DatasetError, inspect_dataset, repair_dataset, validate_dataset
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The tool's flags (each help says its default)."""
     parser = argparse.ArgumentParser(
         prog="python -m hifvla_ms.data",
         description=__doc__,
@@ -27,11 +28,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("command", choices=("inspect", "validate", "repair", "replay", "export-lerobot"))
     parser.add_argument("path", type=Path, help="a <task>.h5 file or a collection folder")
-    parser.add_argument("--out", type=Path, help="export-lerobot: the new dataset folder")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="export-lerobot: the new dataset folder (default: none; export-lerobot requires it)",
+    )
     parser.add_argument(
         "--repo-id", help="export-lerobot: the dataset's name (default: the --out folder name)"
     )
-    parser.add_argument("--save-video", action="store_true", help="replay: also write MP4s of the replay")
+    parser.add_argument(
+        "--save-video", action="store_true", help="replay: also write MP4s of the replay (default: off)"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)

@@ -33,13 +33,19 @@ def task_table(suite: str = "hifvla_suite") -> str:
     return "\n".join(rows)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The tool's subcommands and flags (each help says its default)."""
     parser = argparse.ArgumentParser(prog="python -m hifvla_ms.envs", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     ls = sub.add_parser("list", help="print our tasks as a Markdown table")
     ls.add_argument(
         "--suite", default="hifvla_suite", help="task suite for variants and seeds (default: %(default)s)"
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         print(task_table(args.suite))

@@ -51,14 +51,20 @@ def frame_window_index(t: Any, h: int, stride: int = 1) -> np.ndarray:
 
 
 class MotionHistory:
-    """Batched sliding window of motion grids holding HiF-VLA's ``[N, h, 2, Gh, Gw]`` window.
+    """Batched hindsight windows ``[N, h, 2, Gh, Gw]``, streamed one frame per env and step.
 
-    Call `push` once per observed frame and env, frame 0 included (its grid is ignored, since
-    HiF-VLA's frame-0 grid is zeros by construction). The window itself is the state: a push
-    shifts it by one step and appends the new grid, and an env's first real grid fills every slot
-    (the rule's "repeat at the front"). So `get` is free, which matters because it runs at every
-    policy query and its cost is counted in hif's latency. `reset` restarts the listed envs at
-    "no frame seen".
+    Call `push` once per observed frame and env, frame 0 included: row i of the grids is env i's
+    newest frame's motion on its stream (frame t belongs to stream t mod S; at S = 1 the one stream
+    is the video itself, and frame 0's grid is the I-frame's zeros). The window handed out is
+    `hindsight_window_index(t, h, S)` applied to what was pushed: the same function the training
+    loader (`hifvla_ms.data.loader.WindowDataset`) indexes recorded motion with, so training and
+    inference cannot drift apart.
+
+    Only the last h grids of each stream are kept (a ring per env and stream, slot = position mod
+    h): a window needs stream positions k-h+1 .. k, clamped up to 1, all of which are still there.
+    The window is built at `push` (one gather of h grids per env), so `get` is free: it runs at
+    every policy query and its cost is counted in hif's latency. `reset` restarts the listed envs
+    at "no frame seen".
     """
 
     def __init__(
@@ -67,37 +73,45 @@ class MotionHistory:
         h: int,
         grid: int | tuple[int, int],
         *,
+        stride: int = 1,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
     ) -> None:
-        if num_envs < 1 or h < 1:
-            raise ValueError(f"num_envs and h must be >= 1, got num_envs={num_envs}, h={h}")
+        if num_envs < 1 or h < 1 or stride < 1:
+            raise ValueError(
+                f"num_envs, h and stride must be >= 1, got num_envs={num_envs}, h={h}, stride={stride}"
+            )
         gh, gw = (grid, grid) if isinstance(grid, int) else grid
-        self.num_envs, self.h, self.grid = num_envs, h, (gh, gw)
+        self.num_envs, self.h, self.stride, self.grid = num_envs, h, stride, (gh, gw)
+        self._ring = torch.zeros(num_envs, stride, h, 2, gh, gw, device=device, dtype=dtype)
         self._window = torch.zeros(num_envs, h, 2, gh, gw, device=device, dtype=dtype)
-        self._seen = torch.zeros(num_envs, dtype=torch.long, device=device)  # frames since reset
+        self._seen = np.zeros(num_envs, dtype=np.int64)  # frames since reset
+        self._envs = torch.arange(num_envs, device=device)
 
     @property
     def t(self) -> torch.Tensor:
         """Current step per env (frames seen - 1); -1 before the first frame."""
-        return self._seen - 1
+        return torch.as_tensor(self._seen - 1)
+
+    @property
+    def next_stream(self) -> np.ndarray:
+        """Per env, the stream (t mod S) that the next pushed frame belongs to."""
+        return self._seen % self.stride
 
     def push(self, mv: Any) -> None:
         """Append this step's grid ``[N, 2, Gh, Gw]`` (torch or numpy) for every env."""
-        mv = torch.as_tensor(mv, device=self._window.device, dtype=self._window.dtype)
+        mv = torch.as_tensor(mv, device=self._ring.device, dtype=self._ring.dtype)
         expected = (self.num_envs, 2, *self.grid)
         if tuple(mv.shape) != expected:
             raise ValueError(f"mv must have shape {expected} ([N, 2, Gh, Gw]), got {tuple(mv.shape)}")
-        # A new tensor each push, so a window handed out by `get` never changes afterwards.
-        window = torch.cat([self._window[:, 1:], mv[:, None]], dim=1)
-        first = self._seen == 1  # frame 1: its grid fills the window
-        if first.any():
-            window[first] = mv[first, None].expand(-1, self.h, -1, -1, -1)
-        fresh = self._seen == 0  # frame 0 (the I-frame): the window stays all zeros
-        if fresh.any():
-            window[fresh] = 0
+        t, dev = self._seen, self._ring.device
+        self._ring[self._envs, _on(t % self.stride, dev), _on(t // self.stride % self.h, dev)] = mv
+        self._seen = t + 1
+        stream, positions, zero = hindsight_window_index(t, self.h, self.stride)
+        # Advanced indexing copies: a window handed out by `get` never changes afterwards.
+        window = self._ring[self._envs[:, None], _on(stream, dev)[:, None], _on(positions % self.h, dev)]
+        window[_on(zero, dev)] = 0
         self._window = window
-        self._seen += 1
 
     def get(self) -> torch.Tensor:
         """The window ``[N, h, 2, Gh, Gw]`` at each env's current step (never modified later)."""
@@ -105,13 +119,16 @@ class MotionHistory:
 
     def reset(self, env_idx: Any = None) -> None:
         """Forget the listed envs' history (all when None); int, index list or boolean mask."""
-        idx = torch.as_tensor(
-            env_indices(env_idx, self.num_envs), dtype=torch.long, device=self._window.device
-        )
+        idx = env_indices(env_idx, self.num_envs)
         self._seen[idx] = 0
+        self._ring[idx] = 0
         window = self._window.clone()  # copy on write: earlier `get` results stay as they were
         window[idx] = 0
         self._window = window
+
+
+def _on(index: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(index, device=device)
 
 
 def _check_motion(motion: Any) -> torch.Tensor | np.ndarray:

@@ -9,10 +9,12 @@ the policy. It writes the same keys `hifvla_ms.data.loader.WindowDataset` yields
                     `MotionHistory` window; cost flat in h
   frames/<cam>      uint8 [N, h, H, W, 3]    (history="frames"): the h frames before the current one
 
-With `history_stride` S > 1 the windows follow `hifvla_ms.motion.hindsight_window_index` and
-`frame_window_index`, the rule the loader uses: each env keeps S codec streams, one per residue of
-its step count mod S, and every step feeds one frame to one of them, so the cost per step (and per
-query) is the same as at S = 1; frame windows pick every S-th of the last h*S frames.
+Both windows come from the one rule the training loader indexes recorded episodes with
+(`hifvla_ms.motion.hindsight_window_index` and `frame_window_index`; `tests/test_history_agreement.py`
+checks on a collected episode that the two give identical windows). With `history_stride` S > 1
+each env keeps S motion sources, one per residue of its step count mod S, and every step feeds one
+frame to one of them, so the cost per step (and per query) is the same as at S = 1; the frame
+window picks frames S apart from a ring of the last h*S + 1 frames.
 
 Episode starts are read from `info/elapsed_steps == 0`, so streams restart exactly when envs reset.
 """
@@ -25,53 +27,37 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from hifvla_ms.motion import MotionHistory, MotionSource, make_motion_source
+from hifvla_ms.motion import MotionHistory, MotionSource, frame_window_index, make_motion_source
 from hifvla_ms.policies.base import PolicyRequirements, episode_starts
 
 
-class StridedMotionStreams:
-    """Per env, S motion sources over the frames S apart, each with its `MotionHistory` window.
+class StridedMotionSources:
+    """Per env, S motion sources of one env each: source r of env i sees env i's frames r, r+S, ...
 
-    At step t (frames since the env's reset - 1) the frame goes to stream t mod S, whose window is
-    that step's hindsight: `hindsight_window_index(t, h, S)` on live frames.
+    (At S = 1 one batched source serves all envs; this is the S > 1 case, where envs that reset at
+    different times are on different streams at the same step.)
     """
 
-    def __init__(
-        self,
-        num_envs: int,
-        size: tuple[int, int],
-        h: int,
-        stride: int,
-        motion: str = "mpeg4",
-        device: str | torch.device = "cpu",
-    ):
-        self.stride = stride
-        self.streams: list[list[MotionSource]] = [
+    def __init__(self, num_envs: int, size: tuple[int, int], stride: int, motion: str, device):
+        self.sources: list[list[MotionSource]] = [
             [make_motion_source(motion, 1, size, device=device) for _ in range(stride)]
             for _ in range(num_envs)
         ]
-        self.grid = self.streams[0][0].grid
-        self.windows = [
-            [MotionHistory(1, h, self.grid, device=device) for _ in range(stride)] for _ in range(num_envs)
-        ]
-        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.grid = self.sources[0][0].grid
 
-    def reset(self, env_idx) -> None:
+    def reset(self, env_idx: np.ndarray) -> None:
         for i in np.asarray(env_idx).reshape(-1).tolist():
-            for stream, window in zip(self.streams[i], self.windows[i], strict=True):
-                stream.reset([0])
-                window.reset()
-            self.t[i] = 0
+            for source in self.sources[i]:
+                source.reset([0])
 
-    def step(self, frames: torch.Tensor) -> torch.Tensor:
-        """Feed one frame per env [N, H, W, 3]; the windows [N, h, 2, Gh, Gw] at this step."""
-        out = []
-        for i, frame in enumerate(frames):
-            r = int(self.t[i] % self.stride)
-            self.windows[i][r].push(self.streams[i][r].step(frame[None]))
-            out.append(self.windows[i][r].get()[0])
-            self.t[i] += 1
-        return torch.stack(out)
+    def step(self, frames: torch.Tensor, streams: np.ndarray) -> torch.Tensor:
+        """Env i's frame into its source `streams[i]`; the grids [N, 2, Gh, Gw]."""
+        return torch.cat(
+            [
+                self.sources[i][int(r)].step(frame[None])
+                for i, (frame, r) in enumerate(zip(frames, streams, strict=True))
+            ]
+        )
 
 
 class HistorySupplier:
@@ -86,11 +72,10 @@ class HistorySupplier:
         self.motion = motion or requirements.motion_source  # a registered motion source name
         self.motion_s = 0.0  # time spent in motion extraction since construction
         self.motion_calls = 0
-        self._streams: dict[str, MotionSource] = {}
-        self._strided: dict[str, StridedMotionStreams] = {}
+        self._sources: dict[str, MotionSource | StridedMotionSources] = {}
         self._windows: dict[str, MotionHistory] = {}
-        self._frames: dict[str, torch.Tensor] = {}
-        self._prev: dict[str, torch.Tensor] = {}
+        self._frames: dict[str, torch.Tensor] = {}  # per camera, the ring of recent frames
+        self._frame_t: dict[str, np.ndarray] = {}  # per camera, each env's step t (-1: none yet)
 
     @property
     def active(self) -> bool:
@@ -112,47 +97,43 @@ class HistorySupplier:
 
     def _motion(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
-        if self.stride > 1:
-            if cam not in self._strided:
-                self._strided[cam] = StridedMotionStreams(
-                    self.num_envs, tuple(frame.shape[1:3]), self.h, self.stride, self.motion, frame.device
-                )
-            if starts.any():
-                self._strided[cam].reset(starts.nonzero().squeeze(-1).numpy())
-            window = self._strided[cam].step(frame)
-            self.motion_s += time.perf_counter() - t0
-            self.motion_calls += 1
-            return window
-        if cam not in self._streams:
-            self._streams[cam] = make_motion_source(
-                self.motion, self.num_envs, tuple(frame.shape[1:3]), device=frame.device
+        if cam not in self._sources:
+            size = tuple(frame.shape[1:3])
+            self._sources[cam] = (
+                make_motion_source(self.motion, self.num_envs, size, device=frame.device)
+                if self.stride == 1
+                else StridedMotionSources(self.num_envs, size, self.stride, self.motion, frame.device)
             )
-            grid = self._streams[cam].grid
-            self._windows[cam] = MotionHistory(self.num_envs, self.h, grid, device=frame.device)
+            self._windows[cam] = MotionHistory(
+                self.num_envs, self.h, self._sources[cam].grid, stride=self.stride, device=frame.device
+            )
+        source, window = self._sources[cam], self._windows[cam]
         if starts.any():
             idx = starts.nonzero().squeeze(-1).numpy()
-            self._streams[cam].reset(idx)
-            self._windows[cam].reset(idx)
-        self._windows[cam].push(self._streams[cam].step(frame))
-        window = self._windows[cam].get()
+            source.reset(idx)
+            window.reset(idx)
+        if self.stride == 1:
+            window.push(source.step(frame))
+        else:
+            window.push(source.step(frame, window.next_stream))
         self.motion_s += time.perf_counter() - t0
         self.motion_calls += 1
-        return window
+        return window.get()
 
     def _frame_window(self, cam: str, frame: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
-        # Window of the h frames S apart *before* the current one; at an episode start the first
-        # frame repeated (the loader's `frame_window_index`: frames t-h*S..t-S clamped to frame 0).
-        # The buffer holds the last h*S frames; the window is every S-th of them.
-        span = self.h * self.stride
+        # The frames `frame_window_index(t, h, S)` names (t-h*S .. t-S, clamped to frame 0), from a
+        # ring of the last h*S + 1 frames (slot = frame index mod depth): frame 0 is still there for
+        # as long as a window clamps to it (t < h*S).
+        depth = self.h * self.stride + 1
         if cam not in self._frames:
-            self._frames[cam] = frame.unsqueeze(1).repeat(1, span, 1, 1, 1)
-        buf = self._frames[cam]
-        prev = self._prev.get(cam)
-        if prev is not None:
-            buf = torch.cat([buf[:, 1:], prev.unsqueeze(1)], dim=1)
-        start_idx = starts.nonzero().squeeze(-1).to(buf.device)
-        if start_idx.numel():
-            buf[start_idx] = frame[start_idx].unsqueeze(1).repeat(1, span, 1, 1, 1)
-        self._frames[cam] = buf
-        self._prev[cam] = frame.clone()
-        return buf[:, :: self.stride].clone()
+            self._frames[cam] = torch.zeros(
+                (self.num_envs, depth, *frame.shape[1:]), dtype=frame.dtype, device=frame.device
+            )
+            self._frame_t[cam] = np.full(self.num_envs, -1, dtype=np.int64)
+        ring, t = self._frames[cam], self._frame_t[cam]
+        t += 1
+        t[starts.numpy()] = 0
+        envs = torch.arange(self.num_envs, device=ring.device)
+        ring[envs, torch.as_tensor(t % depth, device=ring.device)] = frame
+        index = frame_window_index(t, self.h, self.stride) % depth
+        return ring[envs[:, None], torch.as_tensor(index, device=ring.device)]  # a copy
