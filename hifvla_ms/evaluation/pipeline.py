@@ -19,6 +19,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from tqdm import tqdm
 
@@ -198,12 +199,21 @@ def policy_for_task(spec: str, seed: int, device: str, obs_map: str, replan_step
     return policy_factory(spec, task_id, seed, device, obs_map, replan_steps)
 
 
-def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str, object, dict | None] | None:
+class UpFrontPolicy(NamedTuple):
+    """What `build_policy_up_front` built: the row it is for, the policy (None under `--ray`, where
+    the actors build their own) and what a policy server sent on connect (else None)."""
+
+    key: str
+    policy: Any
+    metadata: dict | None
+
+
+def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> UpFrontPolicy | None:
     """Build the policy of the first row with episodes to run, before anything is written, so a bad
     `--policy` (a folder that is not a checkpoint, a server that is not there) fails at once with
     the loader's own message (`PolicyLoadError`) instead of as a `policy_error` in every episode.
 
-    Returns (row key, policy, metadata) for that row to use (built for the same number of envs
+    Returns an `UpFrontPolicy` for that row to use (built for the same number of envs
     `run_task` uses, so a server sees no extra connection), or None when nothing is left to run.
     `metadata` is what a policy server sent on connect (its identity, for `results.json`), else None.
     With `--ray` the policies are built inside the actors: this one is only a check and is closed at
@@ -220,8 +230,8 @@ def build_policy_up_front(cfg: EvalConfig, rows: list, todo: list) -> tuple[str,
     metadata = policy_metadata(policy)
     if cfg.ray is not None:
         _close(policy)
-        return key, None, metadata
-    return key, policy, metadata
+        return UpFrontPolicy(key, None, metadata)
+    return UpFrontPolicy(key, policy, metadata)
 
 
 def policy_metadata(policy) -> dict | None:
@@ -303,14 +313,14 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
     todo = [u for u in units if u not in done]
     first = build_policy_up_front(cfg, rows, todo)  # before anything is written
     config, identity = run_config(cfg, rows, len(units))
-    config["policy_metadata"] = first[2] if first is not None else None  # a server's identity
-    if first is not None and first[1] is None:
+    config["policy_metadata"] = first.metadata if first is not None else None  # a server's identity
+    if first is not None and first.policy is None:
         first = None  # --ray: the check's policy is closed; the actors build their own
     try:
         record = open_record(out, config, identity, resume=cfg.resume, overwrite=cfg.overwrite)
     except BaseException:
         if first is not None:
-            _close(first[1])
+            _close(first.policy)
         raise
     bar = tqdm(
         total=len(units),
@@ -353,8 +363,8 @@ def evaluate(cfg: EvalConfig, on_episode_done=None) -> dict:
             make_policy = policy_factory(
                 cfg.policy, task_id, cfg.seed, cfg.device, cfg.obs_map, cfg.replan_steps
             )
-            if first is not None and first[0] == key:  # the policy built up front, for as many envs
-                make_policy, first = (lambda n, built=first[1]: built), None
+            if first is not None and first.key == key:  # the policy built up front, for as many envs
+                make_policy, first = (lambda n, built=first.policy: built), None
             run = run_task(
                 task_id,
                 mine,
