@@ -60,26 +60,8 @@ def test_every_state_leaf_is_two_dimensional(state_dataset):
             assert all(len(s) == 2 and s[0] == t + 1 for s in leaves.values()), (key, leaves)
 
 
-# Env-state replay reports success from one simulated step off each restored state, and a
-# restored state has no PhysX contact warm start. A PlaceBlocksOnPlates episode ends on the first
-# step its last block counts as static (< 1 cm/s); stepping off the restored state before it, that
-# block moved 1.04 cm/s in seed 1 of the two_blocks variant (0.5 cm/s in the recorded run), so
-# ManiSkill reports "not replayed successfully" for it. Action replay (below) reproduces it.
-ENV_STATE_KEYS = [
-    pytest.param(
-        k,
-        marks=pytest.mark.xfail(
-            reason="restored-state step misses the 1 cm/s static threshold", strict=False
-        ),
-    )
-    if k == "PlaceBlocksOnPlates-v1:two_blocks"
-    else k
-    for k in KEYS
-]
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("key", ENV_STATE_KEYS)
+@pytest.mark.parametrize("key", KEYS)
 def test_maniskill_env_state_replay_in_a_fresh_process(state_dataset, key):
     h5_path = state_dataset / f"{task_file_stem(key)}.h5"
     doc = json.loads(h5_path.with_suffix(".json").read_text())

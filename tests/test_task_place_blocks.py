@@ -91,3 +91,21 @@ def test_two_blocks_variant():
     assert run_expert(TASK, seed=3, num_blocks=2)["success"]
     with pytest.raises(ValueError):
         make_env(TASK, num_blocks=4)
+
+
+def test_success_comes_a_step_after_the_last_block_settles():
+    """ManiSkill's env-state replay judges success one step off a restored state (the class
+    docstring): success waits one step after the last latch, so the replayed step needs only the
+    blocks' positions, not a velocity threshold crossed on that very step."""
+    env = make_env(TASK, num_blocks=2)
+    base = env.unwrapped
+    env.reset(seed=0)
+    for block in range(2):
+        _put_block(base, block=block, plate=block)
+    infos = [_settle(env, steps=1) for _ in range(8)]
+    latched = [bool(i["subgoals"][0].all()) for i in infos]
+    success = [bool(i["success"][0]) for i in infos]
+    first = latched.index(True)
+    assert not success[first] and success[first + 1], (latched, success)
+    assert int(base.subgoal_steps[0].max()) == int(base.elapsed_steps[0]) - (len(infos) - 1 - first)
+    env.close()
