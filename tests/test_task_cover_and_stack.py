@@ -15,8 +15,9 @@ from hifvla_ms.experts import make_expert
 TASK = "CoverAndStack-v1"
 
 
-def _run_expert_until(env, num_subgoals: int, swap_roles: bool = False) -> dict:
-    """Step the expert until ``num_subgoals`` latch or the episode ends; returns the last info."""
+def _run_expert_until(env, num_subgoals: int, swap_roles: bool = False, success: bool = False) -> dict:
+    """Step the expert until ``num_subgoals`` latch (and, with ``success``, the episode succeeds: a
+    step after the last latch) or the episode ends; returns the last info."""
     base = env.unwrapped
     expert = make_expert(TASK, num_envs=1)
     expert.reset()
@@ -29,7 +30,10 @@ def _run_expert_until(env, num_subgoals: int, swap_roles: bool = False) -> dict:
                 priv["cover_bowl_pose"],
             )
         _, _, terminated, truncated, info = env.step(expert.act(priv))
-        if int(info["num_subgoals_done"][0]) >= num_subgoals or terminated.any() or truncated.any():
+        reached = int(info["num_subgoals_done"][0]) >= num_subgoals and (
+            not success or bool(info["success"][0])
+        )
+        if reached or terminated.any() or truncated.any():
             break
     return info
 
@@ -84,7 +88,7 @@ def test_covering_hides_the_cube():
     info = _run_expert_until(env, num_subgoals=1)
     assert bool(info["subgoals"][0, 0]), "expert did not cover the cube"
     covered_state = env.unwrapped.get_state_dict()
-    info = _run_expert_until(env, num_subgoals=2)
+    info = _run_expert_until(env, num_subgoals=2, success=True)
     assert bool(info["success"][0])
     stacked_state = env.unwrapped.get_state_dict()
     env.close()

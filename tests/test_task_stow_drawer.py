@@ -44,6 +44,8 @@ def test_chain_blocks_out_of_order_subgoals():
     info = _set_drawer_with_cube(env, 0.13)
     assert info["subgoals"][0].tolist() == [True, True, False]
     info = _set_drawer_with_cube(env, 0.0, settle_steps=1)
+    assert info["subgoals"][0].all() and not bool(info["success"][0])  # success comes a step later
+    _, _, _, _, info = env.step(torch.zeros(1, 7))
     assert bool(info["success"][0])
     steps = base.subgoal_steps[0].tolist()
     assert 0 < steps[0] <= steps[1] < steps[2]
@@ -54,7 +56,7 @@ def test_expert_latches_subgoals_in_order():
     result = run_expert(TASK, seed=5)
     assert result["success"]
     opened, inside, closed = result["subgoal_steps"]
-    assert 0 < opened < inside < closed == result["length"]
+    assert 0 < opened < inside < closed == result["length"] - 1  # success one step after the last latch
 
 
 def test_cube_off_table_fails():

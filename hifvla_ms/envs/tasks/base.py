@@ -25,6 +25,16 @@ How to subclass (override the hooks in the order they run, like ManiSkill tasks 
 5. ``_subgoal_conditions() -> bool[N, K]``: whether each subgoal's condition holds *now*. The base
    latches condition k only once subgoals 0..k-1 are latched (chain semantics; set
    ``CHAINED_SUBGOALS = False`` to latch independently) and only while the episode has not failed.
+   Success is every subgoal latched *at an earlier evaluation* than the current one (and no
+   failure): the base keeps ``all_latched`` (every subgoal latched as of the last ``evaluate()``,
+   one per step) in the recorded task state. Why: ManiSkill's env-state replay
+   (``replay_trajectory --use-env-states``) judges success from one step off each restored state,
+   which has no PhysX contact warm start, so a threshold crossed on the success step itself (a
+   drawer pushed just shut, a block just under the static speed) can be missed on the replayed
+   step. With the latches taken from the recorded state before, the replayed step reproduces
+   success. Measured on 8-episode state sets (seed 0): env-state replay kept 7/8 of
+   StowCubeInDrawer-v1 and 5/8 of PlaceBlocksOnPlates-v1:two_blocks with success on the latching
+   step, and 8/8 of both with it one step later. It costs one step per episode.
 6. ``_failure_reasons() -> int32[N]`` (optional): a ``FailReason`` code per env, 0 for none. The
    first non-zero code is latched and ends the episode (``fail=True``).
 7. ``_evaluate_extras() -> dict`` (optional): extra batched entries for ``info``.
@@ -99,7 +109,9 @@ class SubgoalTask(BaseEnv):
     INSTRUCTION_TEMPLATE: ClassVar[str] = ""
     TASK_STATE_KEYS: ClassVar[tuple[str, ...]] = ()
     CHAINED_SUBGOALS: ClassVar[bool] = True
-    BASE_STATE_KEYS: ClassVar[tuple[str, ...]] = ("subgoals", "subgoal_steps", "fail_reason")
+    # `all_latched`: every subgoal latched as of the previous `evaluate()` (success waits for it,
+    # module docstring, hook 5); derived from `subgoals` when a state recorded without it is restored.
+    BASE_STATE_KEYS: ClassVar[tuple[str, ...]] = ("subgoals", "subgoal_steps", "fail_reason", "all_latched")
 
     DEFAULT_CONTROL_MODE: ClassVar[str] = "pd_ee_delta_pose"
     CAMERA_SIZE_PX: ClassVar[int] = 256
@@ -173,6 +185,7 @@ class SubgoalTask(BaseEnv):
         self.subgoals = torch.zeros((n, k), dtype=torch.bool, device=self.device)
         self.subgoal_steps = torch.full((n, k), -1, dtype=torch.int32, device=self.device)
         self.fail_reason = torch.zeros(n, dtype=torch.int32, device=self.device)
+        self.all_latched = torch.zeros(n, dtype=torch.bool, device=self.device)
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict) -> None:
         # TableSceneBuilder.initialize draws the robot noise from env 0's RNG with a batch-size
@@ -189,6 +202,7 @@ class SubgoalTask(BaseEnv):
         self.subgoals[env_idx] = False
         self.subgoal_steps[env_idx] = -1
         self.fail_reason[env_idx] = int(FailReason.NONE)
+        self.all_latched[env_idx] = False
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self) -> dict[str, Any]:
@@ -208,8 +222,10 @@ class SubgoalTask(BaseEnv):
             self.subgoal_steps[:, k] = torch.where(can_latch, steps, self.subgoal_steps[:, k])
 
         fail = self.fail_reason != 0
+        latched_earlier = self.all_latched & self.subgoals.all(dim=1)
+        self.all_latched = self.subgoals.all(dim=1)
         info = dict(
-            success=self.subgoals.all(dim=1) & ~fail,
+            success=latched_earlier & ~fail,  # an evaluation after the last latch (module docstring, 5)
             fail=fail,
             subgoals=self.subgoals.clone(),
             num_subgoals_done=self.subgoals.sum(dim=1, dtype=torch.int32),
@@ -307,6 +323,9 @@ class SubgoalTask(BaseEnv):
         idx = slice(None) if env_idx is None else torch.as_tensor(env_idx, device=self.device).long()
         for key in self._task_state_keys():
             current = getattr(self, key)
+            if key == "all_latched" and key not in state["task"]:  # recorded before the key existed
+                current[idx] = self.subgoals[idx].all(dim=1)
+                continue
             value = torch.as_tensor(state["task"][key], device=self.device).to(current.dtype)
             current[idx] = value.reshape(current[idx].shape)
         self._after_task_state_restored(

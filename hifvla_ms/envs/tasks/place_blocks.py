@@ -47,14 +47,11 @@ class PlaceBlocksOnPlatesEnv(SubgoalTask):
       ``ON_PLATE_XY_TOL_M`` of the plate's axis, height on the plate's top face within
       ``ON_PLATE_Z_TOL_M``), static, and not grasped. A block on a plate of another colour does not
       count (``info["on_wrong_plate"]`` reports it).
-    - success: every block's subgoal latched at an earlier step, and every block on its plate and
-      not grasped now. "Earlier" means the last block has rested for a step before the episode
-      succeeds: ManiSkill's env-state replay (``replay_trajectory --use-env-states``) judges success
-      from one step off a restored state, which has no PhysX contact warm start, and a block that
-      first drops under the 1 cm/s static threshold on the success step itself can rise over it on
-      that replayed step (measured: 1.04 cm/s against 0.5 cm/s recorded). The latches are part of the
-      recorded state, so with them taken from the step before, the replayed step needs only the
-      block's position, which it reproduces.
+    - success: every block's subgoal latched at an earlier step (the base's rule: ManiSkill's
+      env-state replay reproduces it), and every block on its plate and released now, so a block
+      knocked off while placing another does not count. The now-check reads positions, not the
+      static threshold the latch used: the replayed step off a restored state (no contact warm
+      start) can move a resting block over 1 cm/s (measured: 1.04 cm/s against 0.5 recorded).
     - failure: a block off the table (``OBJECT_OFF_TABLE``).
     """
 
@@ -171,13 +168,7 @@ class PlaceBlocksOnPlatesEnv(SubgoalTask):
 
     def evaluate(self) -> dict[str, Any]:
         info = super().evaluate()
-        # The last latch at an earlier step (class docstring), read from `subgoal_steps` so that it
-        # does not matter how often `evaluate` runs in one step.
-        steps = self.elapsed_steps.to(torch.int32)
-        latched_earlier = self.subgoal_steps.max(dim=1).values < steps
-        # Subgoals latch per block; success also needs every block on its plate now, so a block
-        # knocked off while placing another does not count.
-        info["success"] = info["success"] & latched_earlier & self._placed_now.all(dim=1)
+        info["success"] = info["success"] & self._placed_now.all(dim=1)  # class docstring
         return info
 
     def _failure_reasons(self) -> torch.Tensor:
