@@ -99,7 +99,7 @@ def subcommand(argv: list[str]) -> int:
         p.add_argument(
             "--force",
             action="store_true",
-            help="merge shards whose policy/suite/backend/commit differ (default: off)",
+            help="merge shards of different runs (policy/suite/backend/commit/image size/latency mode/exact reset/horizon; default: off)",
         )
         a = p.parse_args(rest)
         print(merge_dirs(a.dirs, a.out, force=a.force))

@@ -83,7 +83,7 @@ def test_results_record_what_really_ran(broken_run):
     assert [e["success"] for e in eps] == [e["success_once"] for e in eps] == [True, False]
 
 
-def _results_dir(path: Path, seed_index: int, **config) -> Path:
+def _results_dir(path: Path, seed_index: int, horizon: int | None = None, **config) -> Path:
     ep = dict(
         task=BUTTONS,
         seed_index=seed_index,
@@ -99,6 +99,8 @@ def _results_dir(path: Path, seed_index: int, **config) -> Path:
         instruction="",
     )
     tasks, overall = aggregate({BUTTONS: [ep]})
+    if horizon is not None:
+        tasks[BUTTONS]["horizon"] = horizon
     base = dict(policy_id="expert", suite="hifvla_suite", backend="cpu", git_commit="abc", image_size=128)
     path.mkdir()
     doc = dict(
@@ -125,6 +127,39 @@ def test_merge_refuses_shards_of_different_runs_unless_forced(tmp_path, capsys):
     assert merged["config"]["mismatched"] == {"backend": ["cpu", "gpu"], "image_size": [128, 64]}
     c = _results_dir(tmp_path / "c", 1)
     assert main(["merge", str(a), str(c), "--out", str(tmp_path / "ok")]) == 0
+
+
+def test_merge_refuses_a_sim_latency_shard_but_old_shards_count_as_the_defaults(tmp_path, capsys):
+    new = dict(latency_mode="sync", latency_ms=None, exact_reset=False, max_episode_steps=None)
+    sync = _results_dir(tmp_path / "sync", 0, horizon=160, **new)
+    sim = _results_dir(
+        tmp_path / "sim", 1, horizon=160, **{**new, "latency_mode": "sim", "latency_ms": 100.0}
+    )
+    assert main(["merge", str(sync), str(sim), "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err
+    assert "latency_mode differs" in err and "latency_ms differs" in err and not (tmp_path / "m").exists()
+    exact = _results_dir(tmp_path / "exact", 1, horizon=160, **{**new, "exact_reset": True})
+    short = _results_dir(tmp_path / "short", 1, horizon=12, **{**new, "max_episode_steps": 12})
+    for other, key in ((exact, "exact_reset"), (short, "horizon")):
+        assert main(["merge", str(sync), str(other), "--out", str(tmp_path / "m")]) == 2
+        assert f"{key} differs" in capsys.readouterr().err
+    # a shard from before these keys were recorded (no latency_mode, exact_reset, max_episode_steps,
+    # horizon) ran sync, without exact reset, at the tasks' own horizons: it merges with a new one
+    old = _results_dir(tmp_path / "old", 1)
+    assert main(["merge", str(sync), str(old), "--out", str(tmp_path / "ok")]) == 0
+    merged = json.loads((tmp_path / "ok" / "results.json").read_text())
+    assert merged["overall"]["episodes"] == 2 and "mismatched" not in merged["config"]
+    # ...but not with a sim-latency or a shortened one
+    assert main(["merge", str(old), str(sim), "--out", str(tmp_path / "m")]) == 2
+    assert "latency_mode differs" in capsys.readouterr().err
+    assert main(["merge", str(old), str(short), "--out", str(tmp_path / "m")]) == 2
+    assert "max_episode_steps differs" in capsys.readouterr().err
+    # shards of one run that hold different tasks: horizons compared per task, not as one value
+    other_task = _results_dir(tmp_path / "t2", 1, horizon=160, **new)
+    doc = json.loads((other_task / "results.json").read_text())
+    doc["tasks"]["Other-v1"] = {**doc["tasks"][BUTTONS], "horizon": 300}
+    (other_task / "results.json").write_text(json.dumps(doc))
+    assert main(["merge", str(sync), str(other_task), "--out", str(tmp_path / "ok2")]) == 0
 
 
 def test_commit_only_from_a_checkout(tmp_path):

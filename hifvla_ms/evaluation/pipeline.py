@@ -494,7 +494,8 @@ def rebuild(out: Path) -> str:
 
 def merge_dirs(dirs: list[Path], out: Path, force: bool = False) -> str:
     """Merge the shard folders `dirs` into `out` (results.json, success.png, report.md); one summary
-    line. Shards whose policy/suite/backend/commit differ are refused (`ResultsError`) unless `force`."""
+    line. Shards of different runs (`MERGE_KEYS`: policy, suite, backend, commit, image size, latency
+    mode, exact reset, horizon) are refused (`ResultsError`) unless `force`."""
     from hifvla_ms.evaluation.report import plot_foresight, plot_success, write_report
 
     merged = merge_results(dirs, force=force)

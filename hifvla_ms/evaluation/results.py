@@ -23,8 +23,23 @@ SCHEMA_VERSION = 1
 # Episode reasons that are the harness's or the policy's fault, not the task's outcome: counted
 # by `error_rate`, and the eval CLI exits 1 when their share exceeds --max-error-rate.
 ERROR_REASONS = ("policy_error", "infra_error")
-# `config` fields that must agree for `merge` to pool shards (else it refuses, unless --force).
-MERGE_KEYS = ("policy_id", "suite", "backend", "git_commit", "image_size")
+# `config` fields that must agree for `merge` to pool shards (else it refuses, unless --force);
+# `horizon` is compared per task (`tasks.<t>.horizon`).
+MERGE_KEYS = (
+    "policy_id",
+    "suite",
+    "backend",
+    "git_commit",
+    "image_size",
+    "latency_mode",
+    "latency_ms",
+    "exact_reset",
+    "max_episode_steps",
+    "horizon",
+)
+# What a shard that predates a key ran with: it is compared as this value, so old shards still
+# merge with new ones of the same kind of run without --force.
+MERGE_DEFAULTS = {"latency_mode": "sync", "latency_ms": None, "exact_reset": False, "max_episode_steps": None}
 
 
 class ResultsError(ValueError):
@@ -101,13 +116,30 @@ def git_commit(root: Path | None = None) -> str | None:
         return None
 
 
+def _merge_value(doc: dict, key: str):
+    """`doc`'s value of merge key `key`: its config's, else `MERGE_DEFAULTS[key]` (a shard older
+    than the key ran with the default). `horizon` is per task ({task: steps}, from each task's
+    `horizon`): shards of one run may hold different tasks, and a shard from before horizons were
+    recorded has none (its tasks' own horizons; `max_episode_steps` still checks an override)."""
+    if key == "horizon":
+        return {t: v["horizon"] for t, v in doc["tasks"].items() if "horizon" in v}
+    return doc["config"].get(key, MERGE_DEFAULTS.get(key))
+
+
 def mismatched_config(docs: list[dict]) -> dict[str, list]:
-    """The `MERGE_KEYS` on which results documents disagree, with each document's value."""
-    return {
-        key: [d["config"].get(key) for d in docs]
-        for key in MERGE_KEYS
-        if len({json.dumps(d["config"].get(key), sort_keys=True) for d in docs}) > 1
-    }
+    """The `MERGE_KEYS` on which results documents disagree, with each document's value (a key a
+    document lacks counts as its default: `MERGE_DEFAULTS`)."""
+    out = {}
+    for key in MERGE_KEYS:
+        values = [_merge_value(d, key) for d in docs]
+        if key == "horizon":
+            tasks = {t for v in values for t in v}
+            differs = any(len({v[t] for v in values if t in v}) > 1 for t in tasks)
+        else:
+            differs = len({json.dumps(v, sort_keys=True) for v in values}) > 1
+        if differs:
+            out[key] = values
+    return out
 
 
 def latency_section(
@@ -150,8 +182,9 @@ def load_results(run_dir: Path) -> dict:
 def merge_results(run_dirs: list[Path], force: bool = False) -> dict:
     """Combine shard outputs into one results document (figures recomputed from the episodes).
 
-    Shards of different runs (policy, suite, backend, commit or image size: `MERGE_KEYS`) are
-    refused unless `force`; then the merged config lists every value under `mismatched`."""
+    Shards of different runs (policy, suite, backend, commit, image size, latency mode, exact
+    reset or horizon: `MERGE_KEYS`) are refused unless `force`; then the merged config lists every
+    value under `mismatched`."""
     docs = [load_results(d) for d in run_dirs]
     mismatched = mismatched_config(docs)
     if mismatched and not force:
