@@ -269,68 +269,87 @@ def run_chain(s: Settings, out: Path) -> str:
 
 def measure(s: Settings, out: Path, episodes: int = 6, steps: int = 30, eval_episodes: int = 2) -> dict:
     """Per-episode collection, per-step training and per-episode evaluation cost at `s`, scaled to
-    the whole comparison. Runs on the latch variant (the no-cue one costs the same per step)."""
+    the whole comparison. Runs on the latch variant (the no-cue one costs the same per step). A
+    stage whose output is in `out` already is not run again (the estimate is recomputed from it)."""
+    from hifvla_ms.policies.checkpoint import has_checkpoint
+    from hifvla_ms.training.pipeline import TrainConfig, make_dataset
+
     out.mkdir(parents=True, exist_ok=True)
-    small = replace(s, episodes=episodes)
-    run_stage(collect_stage(small, out, "latch", data_dir(out, "latch").exists()))
+    if not (data_dir(out, "latch") / "summary.json").exists():
+        run_stage(collect_stage(replace(s, episodes=episodes), out, "latch"))
     collected = json.loads((data_dir(out, "latch") / "summary.json").read_text())["tasks"]
     (task,) = collected.values()  # the collector's own wall time (env built, episodes, written)
-    cost = dict(collect_s_per_episode=task["wall_s"] / task["episodes"], train_s_per_step={})
-    cost["data_s_per_episode"] = {}
-    cost["eval_s_per_episode"] = {}
+    cost: dict = dict(collect_s_per_episode=task["wall_s"] / task["episodes"], train_s_per_step={})
+    cost.update(data_s_per_episode={}, eval_s_per_episode={}, eval_startup_s={})
     for model in MODELS:
-        from hifvla_ms.training.pipeline import TrainConfig, make_dataset
-
         t0 = time.perf_counter()
         make_dataset(TrainConfig(data=[data_dir(out, "latch")], out=out / "x", model=model,
                                  history=s.history, history_stride=s.stride, chunk=s.chunk))  # fmt: skip
-        cost["data_s_per_episode"][model] = (time.perf_counter() - t0) / episodes
-        run_stage(train_stage(s, out, "latch", model, steps=steps))
+        cost["data_s_per_episode"][model] = (time.perf_counter() - t0) / task["episodes"]
+        if not has_checkpoint(run_dir(out, "latch", model) / "ckpt"):
+            run_stage(train_stage(s, out, "latch", model, steps=steps))
         rows = [json.loads(x) for x in (run_dir(out, "latch", model) / "log.jsonl").read_text().splitlines()]
         rows = [r for r in rows if "elapsed_s" in r]
-        (a, b) = rows[0], rows[-1]  # the first logged rows hold the warm-up steps
+        (a, b) = rows[0], rows[-1]  # from the first logged row: its steps hold the warm-up
         cost["train_s_per_step"][model] = (b["elapsed_s"] - a["elapsed_s"]) / (b["step"] - a["step"])
-        run_stage(eval_stage(replace(s, eval_max_steps=None), out, "latch", model, episodes=eval_episodes))
+        if not (eval_dir(out, "latch", model) / "results.json").exists():
+            run_stage(
+                eval_stage(replace(s, eval_max_steps=None), out, "latch", model, episodes=eval_episodes)
+            )
         res = json.loads((eval_dir(out, "latch", model) / "results.json").read_text())
-        cost["eval_s_per_episode"][model] = res["throughput"]["wall_s"] / res["overall"]["episodes"]
+        # The episodes' own time (`per_node`: while work ran), apart from the start-up of the env
+        # workers and the policy, which a 50-episode run pays once.
+        nodes = res["throughput"].get("per_node") or {}
+        busy = sum(n["wall_s"] for n in nodes.values()) or res["throughput"]["wall_s"]
+        cost["eval_s_per_episode"][model] = busy / res["overall"]["episodes"]
+        cost["eval_startup_s"][model] = res["throughput"]["wall_s"] - busy
+    n = len(VARIANTS)
     hours = dict(
-        collect=len(VARIANTS) * s.episodes * cost["collect_s_per_episode"] / 3600,
-        data=len(VARIANTS) * s.episodes * sum(cost["data_s_per_episode"].values()) / 3600,
-        train={m: len(VARIANTS) * s.steps * v / 3600 for m, v in cost["train_s_per_step"].items()},
-        eval=len(VARIANTS) * s.eval_episodes * sum(cost["eval_s_per_episode"].values()) / 3600,
+        collect=n * s.episodes * cost["collect_s_per_episode"] / 3600,
+        data=n * s.episodes * sum(cost["data_s_per_episode"].values()) / 3600,
+        train={m: n * s.steps * v / 3600 for m, v in cost["train_s_per_step"].items()},
+        eval=n
+        * sum(s.eval_episodes * v + cost["eval_startup_s"][m] for m, v in cost["eval_s_per_episode"].items())
+        / 3600,
     )
     hours["total"] = hours["collect"] + hours["data"] + sum(hours["train"].values()) + hours["eval"]
     result = dict(
-        settings=s.__dict__, measured_on=dict(episodes=episodes, steps=steps), cost=cost, hours=hours
+        settings=s.__dict__,
+        measured_on=dict(episodes=task["episodes"], steps=steps, eval_episodes=eval_episodes),
+        cost=cost,
+        hours=hours,
     )
     (out / "cost.json").write_text(json.dumps(result, indent=2))
     return result
 
 
 def estimate_text(r: dict) -> str:
-    c, h, s = r["cost"], r["hours"], r["settings"]
+    """The estimate as a markdown table: hours of one job each (collect and eval step N = 2 env
+    worker processes, so they keep about 2 cores busy; training runs on one thread)."""
+    c, h, s, m_on = r["cost"], r["hours"], r["settings"], r["measured_on"]
     n_var = len(VARIANTS)
     lines = [
-        f"measured: {r['measured_on']['episodes']} episodes collected, {r['measured_on']['steps']} training "
-        f"steps per model, {s['image_size']} px, h = {s['history']}, S = {s['stride']}, batch {s['batch_size']}, "
-        "one thread",
+        f"measured on {m_on['episodes']} collected episodes, {m_on['steps']} training steps and "
+        f"{m_on['eval_episodes']} evaluation episodes per model; {s['image_size']} px, h = {s['history']}, "
+        f"S = {s['stride']}, batch {s['batch_size']}",
         "",
-        "| item | measured cost | count (both variants) | CPU hours |",
+        "| item | measured cost | count (both variants) | hours |",
         "|---|---|---|---|",
-        f"| collect | {c['collect_s_per_episode']:.2f} s per episode (N={s['num_envs']}) "
+        f"| collect (N = {s['num_envs']} workers) | {c['collect_s_per_episode']:.2f} s per episode "
         f"| {n_var * s['episodes']} episodes | {h['collect']:.2f} |",
-        f"| loader (S codec streams) | {sum(c['data_s_per_episode'].values()):.2f} s per episode, 3 models "
-        f"| {n_var * s['episodes']} episodes | {h['data']:.2f} |",
+        f"| loader (S codec streams), per run | {sum(c['data_s_per_episode'].values()):.3f} s per episode "
+        f"over the 3 models | {n_var * s['episodes']} episodes | {h['data']:.2f} |",
     ]
     for m in MODELS:
         lines.append(
-            f"| train {m} | {c['train_s_per_step'][m]:.3f} s per step | {n_var * s['steps']} steps "
+            f"| train {m} (1 thread) | {c['train_s_per_step'][m]:.3f} s per step | {n_var * s['steps']} steps "
             f"| {h['train'][m]:.2f} |"
         )
     per_ep = ", ".join(f"{m} {v:.1f}" for m, v in c["eval_s_per_episode"].items())
+    start = max(c["eval_startup_s"].values())
     lines += [
-        f"| eval (untrained: full-horizon episodes) | {per_ep} s per episode | {n_var * s['eval_episodes']} "
-        f"episodes per model | {h['eval']:.2f} |",
+        f"| eval (N = {s['num_envs']} workers; untrained checkpoints) | {per_ep} s per episode, "
+        f"start-up <= {start:.0f} s | {s['eval_episodes']} episodes x 6 | {h['eval']:.2f} |",
         f"| total | | | {h['total']:.1f} |",
     ]
     return "\n".join(lines)
