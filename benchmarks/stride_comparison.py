@@ -27,6 +27,13 @@ comparisons. The issue asks for at least 30% first press on latch; the summary s
 was reached (if not: more steps, DAgger, or evaluate the intermediate checkpoints in
 RUN/ckpt/<step>/, saved every 2500 steps).
 
+Cost (`--measure`, 2026-12-17, on the shared 2-core CPU machine; benchmarks/results/
+stride_comparison_cost.txt): collect 7.6 s per episode, training 0.23 s per step for hif and markov
+and 2.25 s for framestack (one thread, batch 32, 96 px), eval about 10 s per episode: about 33 hours
+of jobs in all, 25 of them framestack's two trainings. On a GPU (`--device cuda`) training is the
+part that shrinks. The loader holds each dataset in memory: about 1.7 GB of 96 px frames for 500
+episodes.
+
 `--smoke` runs the same chain with 2 episodes per variant, h = 2, S = 3, 2 training steps and
 12-step evaluations: 361 s on the shared 2-core CPU machine (2026-12-17), almost all of it the
 start-up of the 2 collections and 6 evaluations (about 35-40 s each: CPU env worker processes),
