@@ -31,8 +31,8 @@ Cost (`--measure`, 2026-12-17, on the shared 2-core CPU machine; benchmarks/resu
 stride_comparison_cost.txt): collect 7.6 s per episode, training 0.23 s per step for hif and markov
 and 2.25 s for framestack (one thread, batch 32, 96 px), eval about 10 s per episode: about 33 hours
 of jobs in all, 25 of them framestack's two trainings. On a GPU (`--device cuda`) training is the
-part that shrinks. The loader holds each dataset in memory: about 1.7 GB of 96 px frames for 500
-episodes.
+part that shrinks. The loader holds each dataset in memory: about 1.5 GB of 96 px frames for 500
+episodes (measured episodes: 107 steps on average).
 
 `--smoke` runs the same chain with 2 episodes per variant, h = 2, S = 3, 2 training steps and
 12-step evaluations: 361 s on the shared 2-core CPU machine (2026-12-17), almost all of it the
