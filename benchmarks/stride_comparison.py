@@ -18,8 +18,8 @@ frame shows progress and the mechanics are learnable) first, then `cue=none`
    script checks that every checkpoint carries S;
 4. `python -m hifvla_ms.eval compare`: markov vs hif and framestack vs hif on each variant (success
    and `subgoals>=1`, paired on the seeds, McNemar p). Whether hif's no-cue success approaches its
-   latch success is two different tasks, so `compare` (which pairs episodes of one task) cannot
-   pair them: the summary sets their Wilson intervals side by side.
+   latch success: `compare` pairs episodes of one task key only, so the summary pairs hif's two
+   variants on the suite seeds they share (the same scenes, with and without the cue).
 
 Every stage is resumable: run the script again and it continues (collect/train/eval `--resume`).
 OUT/summary.md gets the table (success, Wilson CI, chain rates, training CPU time) and the
@@ -52,6 +52,8 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+import numpy as np
 
 VARIANTS = {"latch": ("PressButtonsInOrder-v1", 0), "none": ("PressButtonsInOrder-v1:no_cue", 1)}
 MODELS = ("hif", "markov", "framestack")
@@ -204,6 +206,31 @@ def train_seconds(run: Path) -> float | None:
     return total + last
 
 
+def hif_latch_vs_none(out: Path) -> list[str]:
+    """hif on latch vs hif on none, paired on the suite seeds the two variants share (a variant is
+    evaluated on its task's seeds; `eval compare` pairs episodes of one task key only)."""
+    from hifvla_ms.evaluation.results import episode_outcome
+    from hifvla_ms.evaluation.stats import mcnemar_exact_p, paired_bootstrap_ci
+
+    eps = {}
+    for variant, (task, _) in VARIANTS.items():
+        res = json.loads((eval_dir(out, variant, "hif") / "results.json").read_text())["tasks"][task]
+        eps[variant] = {e["seed"]: e for e in res["per_episode"]}
+    seeds = sorted(set(eps["latch"]) & set(eps["none"]))
+    lines = [f"hif, none minus latch, paired on {len(seeds)} shared seeds:"]
+    for metric in METRICS:
+        outcome = episode_outcome(metric)
+        a = np.array([outcome(eps["latch"][x]) for x in seeds], bool)
+        b = np.array([outcome(eps["none"][x]) for x in seeds], bool)
+        lo, hi = paired_bootstrap_ci(a, b, resamples=10000) if seeds else (0.0, 0.0)
+        p = mcnemar_exact_p(a, b) if seeds else 1.0
+        lines.append(
+            f"- {metric}: latch {a.mean() if seeds else 0:.0%}, none {b.mean() if seeds else 0:.0%}, "
+            f"difference {(b.mean() - a.mean()) if seeds else 0:+.2f} [{lo:+.2f}, {hi:+.2f}], McNemar p = {p:.4f}"
+        )
+    return lines
+
+
 def summary(s: Settings, out: Path, walls: dict[str, float]) -> str:
     """OUT/summary.md: the per-model table and the comparisons (also printed)."""
     from hifvla_ms.evaluation.pipeline import comparison_table
@@ -237,18 +264,7 @@ def summary(s: Settings, out: Path, walls: dict[str, float]) -> str:
         + ("(>= 30%, as the issue asks)" if best >= 0.3 else "(< 30%: the mechanics are not learnt yet)"),
         "",
     ]
-    hif = {}
-    for variant, (task, _) in VARIANTS.items():
-        res = json.loads((eval_dir(out, variant, "hif") / "results.json").read_text())["tasks"][task]
-        hif[variant] = (res["success_once"], res["ci95"], (res["chain_rates"] or [0.0])[0])
-    overlap = hif["none"][1][1] >= hif["latch"][1][0] and hif["latch"][1][1] >= hif["none"][1][0]
-    lines += [
-        f"hif on latch: {hif['latch'][0]:.0%} [{hif['latch'][1][0]:.0%}, {hif['latch'][1][1]:.0%}], "
-        f"first press {hif['latch'][2]:.0%}; on none: {hif['none'][0]:.0%} "
-        f"[{hif['none'][1][0]:.0%}, {hif['none'][1][1]:.0%}], first press {hif['none'][2]:.0%} "
-        f"(two tasks, unpaired; Wilson 95% intervals {'overlap' if overlap else 'do not overlap'})",
-        "",
-    ]
+    lines += [*hif_latch_vs_none(out), ""]
     for stage in compare_stages(out):
         a, b = Path(stage.argv[1]), Path(stage.argv[2])
         _, table = comparison_table(a, b, metric=stage.argv[4])

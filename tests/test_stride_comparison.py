@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -51,3 +52,19 @@ def test_every_planned_command_parses_with_its_cli(tmp_path):
                 cfg = train_args(stage.argv)
                 assert (cfg.history, cfg.history_stride) == (settings.history, settings.stride)
                 assert cfg.steps == settings.steps and cfg.model in script.MODELS
+
+
+def test_hif_latch_and_none_are_paired_on_their_shared_seeds(tmp_path):
+    script = _script()
+    # latch: seeds 0-3 succeed; none: seeds 1-4, only seed 1 succeeds (seed 4 has no latch twin)
+    runs = {"latch": {s: s <= 3 for s in range(4)}, "none": {s: s == 1 for s in range(1, 5)}}
+    for variant, outcomes in runs.items():
+        task = script.VARIANTS[variant][0]
+        eps = [dict(seed=s, success_once=ok, num_subgoals=3 if ok else 1) for s, ok in outcomes.items()]
+        path = script.eval_dir(tmp_path, variant, "hif")
+        path.mkdir(parents=True)
+        (path / "results.json").write_text(json.dumps({"tasks": {task: {"per_episode": eps}}}))
+    head, success, first = script.hif_latch_vs_none(tmp_path)
+    assert "paired on 3 shared seeds" in head
+    assert "latch 100%, none 33%, difference -0.67" in success
+    assert "latch 100%, none 100%, difference +0.00" in first  # every episode pressed one button
