@@ -153,13 +153,24 @@ def compare_stages(out: Path) -> list[Stage]:
     return stages
 
 
+def collected(out: Path, variant: str) -> int:
+    """Episodes in the variant's dataset (0 before its collection finished once)."""
+    path = data_dir(out, variant) / "summary.json"
+    return sum(t["episodes"] for t in json.loads(path.read_text())["tasks"].values()) if path.exists() else 0
+
+
 def plan(s: Settings, out: Path, resume_from_disk: bool = True) -> list[Stage]:
-    """Every stage in order; with `resume_from_disk`, a stage whose output exists gets --resume."""
+    """Every stage in order; with `resume_from_disk`, a stage whose output exists gets --resume, and
+    a collection that holds its count already is left out (`collect --resume` would still start
+    its env workers)."""
     from hifvla_ms.policies.checkpoint import has_checkpoint
 
     stages = []
     for variant in VARIANTS:
-        stages.append(collect_stage(s, out, variant, resume_from_disk and data_dir(out, variant).exists()))
+        if not (resume_from_disk and collected(out, variant) >= s.episodes):
+            stages.append(
+                collect_stage(s, out, variant, resume_from_disk and data_dir(out, variant).exists())
+            )
         for model in MODELS:
             ckpt = run_dir(out, variant, model) / "ckpt"
             stages.append(train_stage(s, out, variant, model, resume_from_disk and has_checkpoint(ckpt)))
@@ -384,7 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--out", type=Path, required=True)
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--smoke", action="store_true", help="the whole chain, tiny")
+    parser.add_argument(
+        "--smoke", action="store_true", help="the whole chain, tiny (with --print: its commands)"
+    )
     mode.add_argument("--print", action="store_true", help="print the commands (a shell script); run nothing")
     mode.add_argument("--measure", action="store_true", help="measure per-step costs; print the estimate")
     parser.add_argument("--backend", default=None, help="simulator of collect/eval (default: cpu)")
