@@ -1,7 +1,13 @@
-"""N `physx_cpu` ManiSkill envs, one per worker process, behind the same interface as `ManiSkillSim`.
+"""N `physx_cpu` ManiSkill envs behind the same interface as `ManiSkillSim`: env 0 in this process,
+envs 1..N-1 in one worker process each.
 
 ManiSkill refuses `num_envs > 1` on the CPU backend, so CPU parallelism means processes. Each worker
-holds a `ManiSkillSim` with one sub-env. We drive our own pipes (rather than gymnasium's
+holds a `ManiSkillSim` with one sub-env. Env 0 runs in the driver process (`local=True`, the
+default): stepping is synchronous, so the driver would otherwise sit idle while the workers step;
+this way it steps env 0 meanwhile, and at N=2 on 2 cores there are two busy processes instead of
+three (N=1 needs no worker process at all). Env 0 is the same `ManiSkillSim` writing the same rows,
+so keys, dtypes, seeds and partial resets do not depend on where an env runs; its errors come as
+the same `RuntimeError` naming env worker 0. We drive our own pipes (rather than gymnasium's
 AsyncVectorEnv) because the read-out is a dict of batched tensors plus privileged task state and
 instructions, and because partial resets with explicit seeds must reach only the chosen workers.
 
@@ -17,6 +23,10 @@ Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
     replies `("ok", None)`. No observation is pickled.
   - A reset sends `("reset", seed)`; the reply carries the new episode's instruction.
   - The pipes carry only these small control messages and error tracebacks.
+  - When every pool process has a core of its own (workers + driver <= cores), a process waiting
+    for its next message polls for up to `SPIN_S` before it blocks: on this project's 2-core VM a
+    physics step right after the core slept ran 3.1-4.1 ms instead of 2.3 ms (a sleep of 0.5-1.5 ms
+    between steps; docs/dev-notes/2026-12-17/issue19.md), and the wake-up adds its own latency.
 
 Invariants: the driver's returned tensors are copied out of shared memory (one `TensorDict.clone`
 of a template whose leaves are views of the shared arrays), so a step's tensors never change when
@@ -26,8 +36,10 @@ partial reset by its `"_reset"` mask).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
+import time
 import traceback
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
@@ -41,6 +53,7 @@ from hifvla_ms.envs.sim import STEP_ONLY_KEYS, ManiSkillSim, Readout, SimConfig
 # Step-only leaves are not in a reset's read-out, so the layout adds them: per-env shape () each.
 _STEP_ONLY_DTYPES = {("reward",): "float32", ("terminated",): "bool", ("truncated",): "bool"}
 _ALIGN = 64  # bytes; every array starts on a cache line
+SPIN_S = 0.003  # seconds a pool process polls for its next message before it blocks (see `_spin`)
 
 Layout = list[tuple[tuple[str, ...], tuple[int, ...], str]]  # (key, per-env shape, numpy dtype str)
 
@@ -107,13 +120,48 @@ class _Rows:
         self.shm.close()
 
 
+@contextlib.contextmanager
+def _env_default(name: str, value: str):
+    """Set environment variable `name` to `value` unless it is set, for the duration of the block."""
+    if name in os.environ:
+        yield
+        return
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        os.environ.pop(name, None)
+
+
 def _render_threads(num_envs: int) -> int:
     """Rasteriser threads per worker: each worker's share of the cores this process may use."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // num_envs)
+    return max(1, _cores() // num_envs)
 
 
-def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int) -> None:
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _spin(conn: Connection, budget_s: float) -> None:
+    """Poll `conn` for up to `budget_s` before the caller blocks on it.
+
+    A blocked process sleeps, and on a (virtual) core that went idle the next physics step runs
+    slower and the wake-up itself costs time. Spinning is used only when every process of the
+    pool has a core of its own (`_spin_budget`), and yields the core to any other runnable thread.
+    """
+    if budget_s <= 0:
+        return
+    end = time.perf_counter() + budget_s
+    while not conn.poll() and time.perf_counter() < end:
+        os.sched_yield()
+
+
+def _spin_budget(processes: int) -> float:
+    """How long a pool process may spin for its next message: `SPIN_S` if each process has a core."""
+    return SPIN_S if processes <= _cores() else 0.0
+
+
+def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float = 0.0) -> None:
     # One worker = one env; more than one torch thread per worker only oversubscribes the cores.
     torch.set_num_threads(1)
     # lavapipe (Mesa's CPU Vulkan driver, which renders when there is no GPU) starts one rasteriser
@@ -130,6 +178,7 @@ def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int) -> None:
         return
     while True:
         try:
+            _spin(conn, spin_s)
             cmd, arg = conn.recv()
         except (EOFError, KeyboardInterrupt):
             break
@@ -167,40 +216,50 @@ def _meta(sim: ManiSkillSim) -> dict:
 
 
 class CpuWorkerPool:
-    """`num_envs` worker processes, each with one `physx_cpu` env, sharing one observation block.
+    """`num_envs` `physx_cpu` envs (env 0 in this process unless `local=False`, the others in one worker
+    process each), sharing one observation block.
 
     `step`/`reset` return a `TensorDict` (batch `[num_envs]`, nested keys as in `sim.py`) freshly
     copied out of shared memory. Unlike `ManiSkillSim.step`, `step` returns TorchRL's step layout:
     `reward`, `terminated`, `truncated` and `done` `[num_envs, 1]`.
     """
 
-    def __init__(self, cfg: SimConfig, num_envs: int, start_timeout_s: float = 300.0):
+    def __init__(self, cfg: SimConfig, num_envs: int, start_timeout_s: float = 300.0, local: bool = True):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.cfg = cfg
         self.num_envs = num_envs
         self.device = torch.device("cpu")
         ctx = mp.get_context("spawn")  # fork after torch/Vulkan initialisation is unsafe
-        self._conns: list[Connection] = []
-        self._procs: list[mp.Process] = []
+        self._conns: dict[int, Connection] = {}  # env index -> pipe of its worker process
+        self._procs: dict[int, mp.Process] = {}
         self._shm: shared_memory.SharedMemory | None = None
+        self._local: ManiSkillSim | None = None  # env 0 when it runs in this process
+        self._local_rows: _Rows | None = None
         worker_cfg = SimConfig(**{**cfg.__dict__, "num_envs": 1, "sim_backend": "physx_cpu"})
-        for i in range(num_envs):
+        self._first_remote = 1 if local else 0
+        self._spin_s = _spin_budget(num_envs - self._first_remote + 1)  # the workers and this process
+        for i in range(self._first_remote, num_envs):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=_worker_main,
-                args=(child, worker_cfg, _render_threads(num_envs)),
+                args=(child, worker_cfg, _render_threads(num_envs), self._spin_s),
                 daemon=True,
                 name=f"hifvla-env-{i}",
             )
             proc.start()
             child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
+            self._conns[i] = parent
+            self._procs[i] = proc
         self.seeds = np.zeros(num_envs, dtype=np.int64)
         self._instructions: list[str] = [""] * num_envs
         try:
-            metas = [self._recv(i, timeout=start_timeout_s) for i in range(num_envs)]
+            metas = []
+            if local:  # built while the worker processes start
+                metas.append(
+                    self._local_call(lambda: self._start_local(worker_cfg, _render_threads(num_envs)))
+                )
+            metas += [self._recv(i, timeout=start_timeout_s) for i in self._conns]
             meta = metas[0]
             self.action_low, self.action_high = meta["action_low"], meta["action_high"]
             self.max_episode_steps = meta["max_episode_steps"]
@@ -209,6 +268,21 @@ class CpuWorkerPool:
         except BaseException:
             self.close()  # a worker that failed to start must not leave the others running
             raise
+
+    def _start_local(self, cfg: SimConfig, render_threads: int) -> dict:
+        with _env_default("LP_NUM_THREADS", str(render_threads)):  # as in `_worker_main`
+            self._local = ManiSkillSim(cfg)
+        probe = self._local.reset(np.zeros(1, dtype=np.int64))
+        return dict(_meta(self._local), layout=_layout_of(probe))
+
+    def _local_call(self, fn):
+        """Run `fn` on env 0 (in this process); its errors read like a worker's (a RuntimeError naming it)."""
+        try:
+            return fn()
+        except Exception as exc:
+            raise RuntimeError(
+                f"env worker 0 ({self.cfg.task_id}, in the driver process) failed:\n{traceback.format_exc()}"
+            ) from exc
 
     def _attach(self, layout: Layout, layouts: list[Layout]) -> None:
         for i, other in enumerate(layouts):
@@ -234,9 +308,11 @@ class CpuWorkerPool:
             batch_size=[n],
             device=self.device,
         )
-        for i in range(n):
+        for i in self._conns:
             self._send(i, "attach", (self._shm.name, layout, n, i, action_dim))
-        for i in range(n):
+        if self._local is not None:
+            self._local_rows = _Rows(self._shm.name, layout, n, 0, action_dim)
+        for i in self._conns:
             self._recv(i)
 
     # -- the ManiSkillSim interface ---------------------------------------------------------------
@@ -248,25 +324,43 @@ class CpuWorkerPool:
     def reset(self, seeds: np.ndarray, env_idx: np.ndarray | None = None) -> TensorDict:
         idx = np.arange(self.num_envs) if env_idx is None else np.asarray(env_idx, dtype=np.int64)
         seeds = np.asarray(seeds, dtype=np.int64).reshape(len(idx))
-        for i, s in zip(idx, seeds, strict=True):
-            self._send(int(i), "reset", int(s))
-        for i, s in zip(idx, seeds, strict=True):
-            self._instructions[int(i)] = self._recv(int(i))
-            self.seeds[int(i)] = s
+        remote = [(int(i), int(s)) for i, s in zip(idx, seeds, strict=True) if int(i) in self._conns]
+        for i, s in remote:
+            self._send(i, "reset", s)
+        try:
+            if self._local is not None and 0 in idx:
+                s0 = int(seeds[list(idx).index(0)])
+                self._local_call(
+                    lambda: self._local_rows.write(
+                        self._local.reset(np.asarray([s0], dtype=np.int64)), reset=True
+                    )
+                )
+                self._instructions[0] = self._local.instructions[0]
+                self.seeds[0] = s0
+        finally:  # every worker's reply is read, even when env 0 failed, so the pipes stay in step
+            for i, s in remote:
+                self._instructions[i] = self._recv(i)
+                self.seeds[i] = s
         # Envs that were not reset report their last observation (TorchRL merges by the "_reset" mask).
         return self._reset_template.clone()
 
     def step(self, action: torch.Tensor | np.ndarray) -> TensorDict:
         self._action.copy_(torch.as_tensor(action, dtype=torch.float32).reshape(self._action.shape))
-        for i in range(self.num_envs):
+        for i in self._conns:
             self._send(i, "step", None)
-        for i in range(self.num_envs):
-            self._recv(i)
+        try:
+            if self._local is not None:  # env 0 steps here while the workers step the others
+                rows = self._local_rows
+                self._local_call(lambda: rows.write(self._local.step(rows.action.clone()), reset=False))
+        finally:
+            for i in self._conns:
+                self._recv(i)
         torch.logical_or(self._terminated, self._truncated, out=self._done)
         return self._template.clone()
 
     def close(self) -> None:
-        for i, (conn, proc) in enumerate(zip(self._conns, self._procs, strict=True)):
+        for i, proc in self._procs.items():
+            conn = self._conns[i]
             if proc.is_alive():
                 try:
                     self._send(i, "close", None)
@@ -279,6 +373,12 @@ class CpuWorkerPool:
             conn.close()
         self._procs.clear()
         self._conns.clear()
+        if self._local is not None:
+            if self._local_rows is not None:
+                self._local_rows.close()
+                self._local_rows = None
+            self._local.close()
+            self._local = None
         if self._shm is not None:
             self._template = self._reset_template = self._action = self._done = None  # drop views first
             self._shm.close()
@@ -287,7 +387,7 @@ class CpuWorkerPool:
 
     def __del__(self):  # best effort: never leave orphan simulators or shared memory behind
         try:
-            if self._procs or self._shm is not None:
+            if self._procs or self._shm is not None or self._local is not None:
                 self.close()
         except Exception:
             pass
@@ -302,6 +402,7 @@ class CpuWorkerPool:
     def _recv(self, i: int, timeout: float | None = 600.0):
         conn = self._conns[i]
         try:
+            _spin(conn, self._spin_s)
             if timeout is not None and not conn.poll(timeout):
                 raise WorkerDiedError(f"env worker {i} did not answer within {timeout:.0f} s")
             status, payload = conn.recv()
