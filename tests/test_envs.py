@@ -57,6 +57,24 @@ def test_partial_reset_leaves_other_env_untouched():
         b.close()
 
 
+def test_env_in_the_driver_and_env_in_a_worker_run_the_same_episode():
+    # Env 0 steps in this process, env 1 in a worker process: the same seed and actions must give
+    # the same episode wherever an env runs.
+    env = make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=0)
+    try:
+        td = env.reset(TensorDict({"reset_seed": torch.tensor([42, 42])}, batch_size=[2]))
+        assert torch.equal(td["observation"][0], td["observation"][1])
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(5):
+            act = (torch.rand(1, env.action_spec.shape[-1], generator=gen) * 2 - 1).expand(2, -1)
+            td = env.step(td.set("action", act.clone()))["next"]
+        assert torch.equal(td["observation"][0], td["observation"][1])
+        assert torch.equal(td["reward"][0], td["reward"][1])
+        assert td["episode_seed"].tolist() == [42, 42]
+    finally:
+        env.close()
+
+
 def test_same_seed_gives_identical_first_observations(rgb_env):
     first = rgb_env.reset(TensorDict({"reset_seed": torch.tensor([7, 8])}, batch_size=[2]))
     other = make_env(TASK, num_envs=1, backend="cpu", obs="rgb", image_size=64, seed=7)
