@@ -110,7 +110,8 @@ class MotionHistory:
         stream, positions, zero = hindsight_window_index(t, self.h, self.stride)
         # Advanced indexing copies: a window handed out by `get` never changes afterwards.
         window = self._ring[self._envs[:, None], _on(stream, dev)[:, None], _on(positions % self.h, dev)]
-        window[_on(zero, dev)] = 0
+        if zero.any():  # CPU indices: no boolean-mask sync on a GPU window at every query
+            window[_on(np.flatnonzero(zero), dev)] = 0
         self._window = window
 
     def get(self) -> torch.Tensor:

@@ -76,6 +76,7 @@ class HistorySupplier:
         self._windows: dict[str, MotionHistory] = {}
         self._frames: dict[str, torch.Tensor] = {}  # per camera, the ring of recent frames
         self._frame_t: dict[str, np.ndarray] = {}  # per camera, each env's step t (-1: none yet)
+        self._envs: torch.Tensor | None = None  # arange(N) on the frames' device, for the ring's gathers
 
     @property
     def active(self) -> bool:
@@ -130,10 +131,10 @@ class HistorySupplier:
                 (self.num_envs, depth, *frame.shape[1:]), dtype=frame.dtype, device=frame.device
             )
             self._frame_t[cam] = np.full(self.num_envs, -1, dtype=np.int64)
-        ring, t = self._frames[cam], self._frame_t[cam]
+            self._envs = torch.arange(self.num_envs, device=frame.device)
+        ring, t, envs = self._frames[cam], self._frame_t[cam], self._envs
         t += 1
         t[starts.numpy()] = 0
-        envs = torch.arange(self.num_envs, device=ring.device)
         ring[envs, torch.as_tensor(t % depth, device=ring.device)] = frame
         index = frame_window_index(t, self.h, self.stride) % depth
         return ring[envs[:, None], torch.as_tensor(index, device=ring.device)]  # a copy
