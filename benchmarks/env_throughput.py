@@ -6,7 +6,9 @@ gymnasium `AsyncVectorEnv` (context "spawn", shared memory) over ManiSkill's `CP
 the same N, measured in the same run. Both sides get the same pre-drawn random actions (no action
 sampling inside the timed loop) and the same control mode, obs mode and image size. Ours reads out
 what a non-expert policy gets (`privileged=False`); `--privileged` reads the experts' privileged
-state too.
+state too. Both sides reset an env whose episode ended, as a collector does: the peer through
+AsyncVectorEnv's autoreset, ours through TorchRL's `step_and_maybe_reset` (the call TorchRL's
+collectors make). `env.step` alone would skip the resets and TorchRL's move of "next" to the root.
 
 Side by side: for each (obs, N) both vector envs are open at once (an idle side's workers block on
 their pipes and use no CPU) and the timed windows alternate ours, peer, ours, peer, ... after one
@@ -36,7 +38,7 @@ def _actions(n: int, dim: int, count: int, seed: int = 0) -> np.ndarray:
 
 
 class Ours:
-    """Our `make_env(backend="cpu")`; `window()` times `steps` env.step calls in env-steps/s."""
+    """Our `make_env(backend="cpu")`; `window()` times `steps` `step_and_maybe_reset` calls in env-steps/s."""
 
     def __init__(self, args, n: int, obs: str, steps: int):
         from hifvla_ms.envs import make_env
@@ -59,7 +61,7 @@ class Ours:
         env, td = self.env, self.td
         t0 = time.perf_counter()
         for a in self.actions:
-            td = env.step(td.set("action", a))["next"]
+            _, td = env.step_and_maybe_reset(td.set("action", a))
         rate = len(self.actions) * self.n / (time.perf_counter() - t0)
         self.td = td
         return rate

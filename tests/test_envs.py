@@ -181,3 +181,35 @@ def test_read_out_follows_what_the_policy_needs():
         lean.close()
     with pytest.raises(RuntimeError, match=r"info_keys \['sucess'\] are not in"):
         make_env(task, num_envs=1, backend="cpu", obs="state", info_keys=["sucess"])
+
+
+def test_step_and_maybe_reset_moves_next_to_the_root_as_torchrl_does():
+    # Our specialised step_mdp must give what TorchRL's generic one gives, through partial resets
+    # (max_episode_steps=3, envs one step apart), and a reset must never write into the step it follows.
+    from torchrl.envs.utils import _StepMDP
+
+    env = make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=3, max_episode_steps=3)
+    try:
+        generic = _StepMDP(env, exclude_action=False)
+        gen = torch.Generator().manual_seed(0)
+        td = env.step(env.reset().set("action", torch.zeros(2, env.action_spec.shape[-1])))["next"]
+        td = env.reset(td.set("_reset", torch.tensor([[False], [True]])))  # env 1 restarts: one step apart
+        partial = 0
+        for _ in range(7):
+            td.set("action", torch.rand(2, env.action_spec.shape[-1], generator=gen) * 2 - 1)
+            full = env.step(td)
+            stored = full["next"].clone()
+            ours, theirs = env._step_mdp(full), generic(full)
+            assert set(ours.keys(True, True)) == set(theirs.keys(True, True))
+            assert (ours.exclude("instruction") == theirs.exclude("instruction")).all()
+            assert ours["instruction"] == theirs["instruction"]
+            assert ours.get("instruction") is not full["next"].get("instruction")
+            partial += int(full["next", "done"].sum()) == 1
+            td = env.maybe_reset(ours)
+            assert (full["next"].exclude("instruction") == stored.exclude("instruction")).all()
+            assert full["next", "instruction"] == stored["instruction"]
+        assert partial >= 4  # the resets above were partial ones
+        _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, env.action_spec.shape[-1])))
+        assert "reward" not in td and td["observation"].shape[0] == 2
+    finally:
+        env.close()

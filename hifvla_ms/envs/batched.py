@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import _StepMDP
 
 from hifvla_ms.envs.sim import STEP_ONLY_KEYS, ManiSkillSim, Readout, SimConfig
 from hifvla_ms.envs.workers import CpuWorkerPool
@@ -164,6 +165,13 @@ class ManiSkillEnv(EnvBase):
         self._first_seed = 0 if seed is None else int(seed)
         self._first_reset = True
 
+    @property
+    def _step_mdp(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        # TorchRL calls this in `step_and_maybe_reset` (every collector step) to move "next" to the root.
+        if self.__dict__.get("_fast_step_mdp") is None:
+            self.__dict__["_fast_step_mdp"] = _FastStepMDP(self)
+        return self.__dict__["_fast_step_mdp"]
+
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict_out)
@@ -180,14 +188,8 @@ class ManiSkillEnv(EnvBase):
         return self._with_instructions(td)
 
     def _with_instructions(self, td: TensorDictBase) -> TensorDictBase:
-        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place). Its members
-        # are made on the env's device: a stack of device-less strings would be copied member by
-        # member by `set` (~120 us a step against ~25 us here).
-        dev = self.device
-        stack = NonTensorStack(
-            *[NonTensorData(data=s, batch_size=[], device=dev) for s in self._instructions]
-        )
-        td.set("instruction", stack)
+        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place).
+        td.set("instruction", _instruction_stack(self._instructions, self.device))
         return td
 
     def close(self, *, raise_if_closed: bool = True) -> None:
@@ -195,6 +197,61 @@ class ManiSkillEnv(EnvBase):
             self.sim.close()
             self.sim = None
         super().close(raise_if_closed=raise_if_closed)
+
+
+class _FastStepMDP:
+    """TorchRL's `step_mdp` (next -> root, as `EnvBase.step_and_maybe_reset` does it) for this env's key set.
+
+    Why not TorchRL's own `_StepMDP`: it walks nested key trees and clones the instruction stack
+    member by member, ~300 us of the ~750 us a CPU `step_and_maybe_reset` costs the driver at N=2
+    (docs/dev-notes/2026-12-17/issue19-s6.md), serial with the workers. Our output is flat and
+    known: the top-level observation entries (sub-tensordicts are shallow-copied, as TorchRL does)
+    and the done flags come from "next", the rest of the root stays, reward and "_reset" go. The
+    instruction stack is rebuilt from its strings, so a partial reset that merges into the new root
+    never writes into the stack of the step that was returned. Anything outside that shape (a root
+    sub-tensordict with keys "next" lacks, a lazy stack, a missing entry) goes to TorchRL's `_StepMDP`;
+    tests/test_envs.py checks that both give the same tensordict.
+    """
+
+    def __init__(self, env: ManiSkillEnv):
+        self.generic = _StepMDP(env, exclude_action=False)
+        self.device = env.device
+        observations = env.observation_spec.keys(include_nested=True, leaves_only=True)
+        tops = [_top(k) for k in [*observations, *env.done_keys]]
+        self.from_next = list(dict.fromkeys(tops))  # top-level entries, in spec order
+        self.drop = {"next", "_reset", *map(_top, env.reward_keys), *self.from_next}
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        nxt = tensordict._get_str("next", None) if type(tensordict) is TensorDict else None
+        if type(nxt) is not TensorDict:
+            return self.generic(tensordict)
+        out = {}
+        for key, value in tensordict.items():
+            if key not in self.drop:
+                out[key] = value.copy() if is_tensor_collection(value) else value
+        for key in self.from_next:
+            value = nxt._get_str(key, None)
+            if value is None:
+                return self.generic(tensordict)
+            if isinstance(value, NonTensorStack):
+                value = _instruction_stack(value.tolist(), self.device)
+            elif is_tensor_collection(value):
+                root = tensordict._get_str(key, None)
+                if type(value) is not TensorDict or (root is not None and not root.keys() <= value.keys()):
+                    return self.generic(tensordict)
+                value = value.copy()
+            out[key] = value
+        return TensorDict._new_unsafe(out, batch_size=tensordict.batch_size, device=tensordict.device)
+
+
+def _top(key: str | tuple[str, ...]) -> str:
+    return key if isinstance(key, str) else key[0]
+
+
+def _instruction_stack(instructions: list[str], device: torch.device) -> NonTensorStack:
+    # Members made on the env's device: a stack of device-less strings would be copied member by
+    # member by `set` (~120 us a step against ~25 us here).
+    return NonTensorStack(*[NonTensorData(data=s, batch_size=[], device=device) for s in instructions])
 
 
 def resolve_backend(backend: str) -> str:
