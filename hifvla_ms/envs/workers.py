@@ -27,6 +27,13 @@ Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
     for its next message polls for up to `SPIN_S` before it blocks: on this project's 2-core VM a
     physics step right after the core slept ran 3.1-4.1 ms instead of 2.3 ms (a sleep of 0.5-1.5 ms
     between steps; docs/dev-notes/2026-12-17/issue19.md), and the wake-up adds its own latency.
+  - Every simulator (the workers' and env 0) is built and driven under `torch.inference_mode()`:
+    nothing differentiates through ManiSkill's many small tensor ops, and skipping autograd's
+    bookkeeping makes a state step ~15% cheaper (`benchmarks/sim_inference_mode.py`). Its tensors
+    never leave it: each read-out is copied into the shared rows, and what the driver returns are
+    normal tensors cloned from those. A simulator must stay in that mode for good (ManiSkill updates
+    its own tensors in place, which PyTorch refuses for inference tensors outside the mode), so
+    every call into env 0 goes through `_local_call`.
 
 Invariants: the driver's returned tensors are copied out of shared memory (one `TensorDict.clone`
 of a template whose leaves are views of the shared arrays), so a step's tensors never change when
@@ -162,6 +169,11 @@ def _spin_budget(processes: int) -> float:
 
 
 def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float = 0.0) -> None:
+    with torch.inference_mode():  # the whole life of the simulator (see the module docstring)
+        _serve(conn, cfg, render_threads, spin_s)
+
+
+def _serve(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float) -> None:
     # One worker = one env; more than one torch thread per worker only oversubscribes the cores.
     torch.set_num_threads(1)
     # lavapipe (Mesa's CPU Vulkan driver, which renders when there is no GPU) starts one rasteriser
@@ -276,9 +288,11 @@ class CpuWorkerPool:
         return dict(_meta(self._local), layout=_layout_of(probe))
 
     def _local_call(self, fn):
-        """Run `fn` on env 0 (in this process); its errors read like a worker's (a RuntimeError naming it)."""
+        """Run `fn` on env 0 (in this process), under `torch.inference_mode()` as the workers run theirs
+        (module docstring); its errors read like a worker's (a RuntimeError naming it)."""
         try:
-            return fn()
+            with torch.inference_mode():
+                return fn()
         except Exception as exc:
             raise RuntimeError(
                 f"env worker 0 ({self.cfg.task_id}, in the driver process) failed:\n{traceback.format_exc()}"
@@ -335,7 +349,7 @@ class CpuWorkerPool:
                         self._local.reset(np.asarray([s0], dtype=np.int64)), reset=True
                     )
                 )
-                self._instructions[0] = self._local.instructions[0]
+                self._instructions[0] = self._local_call(lambda: self._local.instructions[0])
                 self.seeds[0] = s0
         finally:  # every worker's reply is read, even when env 0 failed, so the pipes stay in step
             for i, s in remote:
@@ -377,8 +391,8 @@ class CpuWorkerPool:
             if self._local_rows is not None:
                 self._local_rows.close()
                 self._local_rows = None
-            self._local.close()
-            self._local = None
+            local, self._local = self._local, None
+            self._local_call(local.close)
         if self._shm is not None:
             self._template = self._reset_template = self._action = self._done = None  # drop views first
             self._shm.close()
