@@ -168,6 +168,42 @@ def test_a_steps_tensors_do_not_change_when_the_next_step_runs(rgb_env):
     assert (second["info", "elapsed_steps"] == first["info", "elapsed_steps"] + 1).all()
 
 
+def test_a_steps_leaves_are_independent_copies(rgb_env):
+    # A step's leaves share one fresh buffer (workers._Snapshot): writing into one leaf must change
+    # neither its neighbours, nor the shared rows the next step is copied from.
+    td = rgb_env.reset()
+    first = rgb_env.rand_step(td)["next"]
+    kept = first.exclude("instruction").clone()
+    first["observation"].fill_(float("nan"))
+    first["rgb", "base"].zero_()
+    first["reward"].fill_(-1e9)
+    assert (
+        first.exclude("instruction", "observation", "reward", ("rgb", "base"))
+        == kept.exclude("observation", "reward", ("rgb", "base"))
+    ).all()
+    none = np.zeros(0, dtype=np.int64)
+    again = rgb_env.sim.reset(none, none)  # nothing reset: every env reports its last read-out again
+    assert torch.equal(again["observation"], kept["observation"])
+    assert torch.equal(again["rgb", "base"], kept["rgb", "base"])
+    assert (
+        again["observation"].untyped_storage().data_ptr() != first["observation"].untyped_storage().data_ptr()
+    )
+    second = rgb_env.rand_step(first.clone())["next"]
+    assert torch.isfinite(second["observation"]).all() and (second["reward"] > -1e8).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16, torch.float16])
+def test_the_finite_check_sees_nan_and_inf_in_every_float_dtype(dtype):
+    from hifvla_ms.envs.batched import _all_finite
+
+    good = torch.linspace(-1, 1, 16, dtype=dtype).reshape(2, 8)
+    assert _all_finite(good) and _all_finite(good.t()) and _all_finite(good.requires_grad_())
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        x = good.detach().clone()
+        x[1, 3] = bad
+        assert not _all_finite(x) and not _all_finite(x[:, 2:].t())
+
+
 def test_read_out_follows_what_the_policy_needs():
     task = "PressButtonsInOrder-v1"  # one of ours: it has privileged state
     lean = make_env(task, num_envs=2, backend="cpu", obs="state", privileged=False, info_keys=["success"])

@@ -137,7 +137,7 @@ class ManiSkillEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
-        if not torch.isfinite(action).all():
+        if not _all_finite(action):
             bad = ~torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
             raise NonFiniteActionError(
                 f"non-finite action (NaN/inf) for env(s) {bad.nonzero().flatten().tolist()} of {self.task_id}; "
@@ -188,8 +188,11 @@ class ManiSkillEnv(EnvBase):
         return self._with_instructions(td)
 
     def _with_instructions(self, td: TensorDictBase) -> TensorDictBase:
-        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place).
-        td.set("instruction", _instruction_stack(self._instructions, self.device))
+        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place). Set
+        # unvalidated: it is built with the env's batch size and device, and `set`'s checks cost
+        # ~15 us a step inside the step loop.
+        stack = _instruction_stack(self._instructions, self.device)
+        td._set_str("instruction", stack, validated=True, inplace=False, non_blocking=False)
         return td
 
     def close(self, *, raise_if_closed: bool = True) -> None:
@@ -242,6 +245,14 @@ class _FastStepMDP:
                 value = value.copy()
             out[key] = value
         return TensorDict._new_unsafe(out, batch_size=tensordict.batch_size, device=tensordict.device)
+
+
+def _all_finite(x: torch.Tensor) -> bool:
+    """Whether every element of `x` is finite (no NaN, no inf)."""
+    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
+        # numpy checks a few floats in ~4 us against ~10 us for torch's isfinite + all + bool
+        return bool(np.isfinite(x.detach().numpy()).all())
+    return bool(torch.isfinite(x).all())
 
 
 def _top(key: str | tuple[str, ...]) -> str:

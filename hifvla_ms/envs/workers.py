@@ -35,9 +35,9 @@ Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
     its own tensors in place, which PyTorch refuses for inference tensors outside the mode), so
     every call into env 0 goes through `_local_call`.
 
-Invariants: the driver's returned tensors are copied out of shared memory (one `TensorDict.clone`
-of a template whose leaves are views of the shared arrays), so a step's tensors never change when
-the next step runs. Rows of workers that were not reset keep their last read-out (TorchRL merges a
+Invariants: the driver's returned tensors are copied out of shared memory (one copy of the rows'
+part of the block per step, whose views become the leaves: `_Snapshot`), so a step's tensors never
+change when the next step runs. Rows of workers that were not reset keep their last read-out (TorchRL merges a
 partial reset by its `"_reset"` mask).
 """
 
@@ -125,6 +125,56 @@ class _Rows:
         self.rows.clear()
         self.action = None
         self.shm.close()
+
+
+class _Snapshot:
+    """A fresh copy of some shared rows as a TensorDict: one memcpy of the shared block, then views.
+
+    Why not `TensorDict.clone()` of a template whose leaves are the shared arrays: it copies leaf by
+    leaf through tensordict's generic machinery, 54 us at N=2 on a PushCube state read-out (~90 us
+    inside a real step loop), serial with the workers on every step; this copies the whole block at
+    once and makes each leaf a strided view of the copy (~25 us). The leaves of one snapshot share
+    one new storage (as a consolidated TensorDict's do); nothing else ever writes to it, so a
+    snapshot never changes when the next step runs.
+    """
+
+    def __init__(self, block: torch.Tensor, template: TensorDict):
+        base = block.data_ptr()
+        self.block = block
+        self.batch_size = template.batch_size
+        self.device = template.device
+        self.dtypes: list[torch.dtype] = []
+        self.leaves: list[tuple[tuple[str, ...], int, tuple[int, ...], tuple[int, ...], int]] = []
+        end = 0
+        for key, leaf in template.items(True, True):
+            offset = leaf.data_ptr() - base
+            if not 0 <= offset < block.numel() or offset % leaf.element_size():
+                raise RuntimeError(f"template leaf {key} is not an aligned view of the shared block")
+            key = key if isinstance(key, tuple) else (key,)
+            if leaf.dtype not in self.dtypes:
+                self.dtypes.append(leaf.dtype)
+            dtype_index = self.dtypes.index(leaf.dtype)
+            self.leaves.append(
+                (key, dtype_index, tuple(leaf.shape), leaf.stride(), offset // leaf.element_size())
+            )
+            end = max(end, offset + leaf.numel() * leaf.element_size())
+        # The block's regions are _ALIGN-sized, so the copy holds whole elements of every dtype.
+        self.nbytes = -(-end // _ALIGN) * _ALIGN
+
+    def __call__(self) -> TensorDict:
+        fresh = self.block[: self.nbytes].clone()
+        typed = [fresh.view(dtype) for dtype in self.dtypes]
+        tree: dict = {}
+        for key, dtype_index, shape, stride, offset in self.leaves:
+            node = tree
+            for name in key[:-1]:
+                node = node.setdefault(name, {})
+            node[key[-1]] = torch.as_strided(typed[dtype_index], shape, stride, offset)
+        return self._nest(tree)
+
+    def _nest(self, tree: dict) -> TensorDict:
+        entries = {k: self._nest(v) if type(v) is dict else v for k, v in tree.items()}
+        return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
 
 
 @contextlib.contextmanager
@@ -308,19 +358,17 @@ class CpuWorkerPool:
         self._shm = shared_memory.SharedMemory(create=True, size=_layout_bytes(layout, n, action_dim))
         views, actions = _views(self._shm.buf, layout, n, action_dim)
         self._action = torch.from_numpy(actions)
-        # The templates' leaves ARE the shared arrays; outputs are clones of them (see module docstring).
+        # The templates' leaves ARE the shared arrays; outputs are snapshots of them (see module docstring).
         leaves = {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()}
-        step_only = {key: leaves.pop(key[0]).view(n, 1) for key in STEP_ONLY_KEYS}
-        self._reset_template = TensorDict(leaves, batch_size=[n], device=self.device)
+        step_only = {key[0]: leaves.pop(key[0]).view(n, 1) for key in STEP_ONLY_KEYS}
+        # through numpy, which holds the buffer: closing the block while a view lives fails loudly
+        block = torch.from_numpy(np.ndarray((self._shm.size,), dtype=np.uint8, buffer=self._shm.buf))
+        self._reset_snapshot = _Snapshot(block, TensorDict(leaves, batch_size=[n], device=self.device))
         # A step comes out in TorchRL's step layout, so the env adds nothing but the instructions:
         # reward/terminated/truncated [N, 1] (views of the shared rows) and done [N, 1], which
-        # `step` computes into a driver-side tensor.
-        self._done = torch.zeros(n, 1, dtype=torch.bool)
-        self._terminated, self._truncated = step_only[("terminated",)], step_only[("truncated",)]
-        self._template = TensorDict(
-            {**leaves, **{k[0]: v for k, v in step_only.items()}, "done": self._done},
-            batch_size=[n],
-            device=self.device,
+        # `step` computes from the snapshot's flags.
+        self._step_snapshot = _Snapshot(
+            block, TensorDict({**leaves, **step_only}, batch_size=[n], device=self.device)
         )
         for i in self._conns:
             self._send(i, "attach", (self._shm.name, layout, n, i, action_dim))
@@ -356,10 +404,12 @@ class CpuWorkerPool:
                 self._instructions[i] = self._recv(i)
                 self.seeds[i] = s
         # Envs that were not reset report their last observation (TorchRL merges by the "_reset" mask).
-        return self._reset_template.clone()
+        return self._reset_snapshot()
 
     def step(self, action: torch.Tensor | np.ndarray) -> TensorDict:
-        self._action.copy_(torch.as_tensor(action, dtype=torch.float32).reshape(self._action.shape))
+        # `copy_` casts any dtype and device; detached so the shared array never joins a graph.
+        action = action.detach() if isinstance(action, torch.Tensor) else torch.as_tensor(action)
+        self._action.copy_(action.reshape(self._action.shape))
         for i in self._conns:
             self._send(i, "step", None)
         try:
@@ -369,8 +419,15 @@ class CpuWorkerPool:
         finally:
             for i in self._conns:
                 self._recv(i)
-        torch.logical_or(self._terminated, self._truncated, out=self._done)
-        return self._template.clone()
+        out = self._step_snapshot()
+        out._set_str(
+            "done",
+            torch.logical_or(out._get_str("terminated", None), out._get_str("truncated", None)),
+            validated=True,
+            inplace=False,
+            non_blocking=False,
+        )
+        return out
 
     def close(self) -> None:
         for i, proc in self._procs.items():
@@ -394,7 +451,7 @@ class CpuWorkerPool:
             local, self._local = self._local, None
             self._local_call(local.close)
         if self._shm is not None:
-            self._template = self._reset_template = self._action = self._done = None  # drop views first
+            self._step_snapshot = self._reset_snapshot = self._action = None  # drop views first
             self._shm.close()
             self._shm.unlink()
             self._shm = None
