@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -247,5 +249,57 @@ def test_step_and_maybe_reset_moves_next_to_the_root_as_torchrl_does():
         assert partial >= 4  # the resets above were partial ones
         _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, env.action_spec.shape[-1])))
         assert "reward" not in td and td["observation"].shape[0] == 2
+    finally:
+        env.close()
+
+
+def _signalled_episode(env, steps: int = 12, pause_s: float = 0.0) -> torch.Tensor:
+    """Observations of a fixed episode (seeds 5 and 6, seeded random actions)."""
+    td = env.reset(TensorDict({"reset_seed": torch.tensor([5, 6])}, batch_size=[2]))
+    gen = torch.Generator().manual_seed(3)
+    seen = []
+    for k in range(steps):
+        if pause_s and k % 3 == 2:
+            time.sleep(pause_s)  # a slow policy: the worker stops spinning and sleeps on its pipe
+        act = torch.rand(2, env.action_spec.shape[-1], generator=gen) * 2 - 1
+        td = env.step(td.set("action", act))["next"]
+        assert td["info", "elapsed_steps"].tolist() == [k + 1, k + 1]
+        seen.append(td["observation"].clone())
+    return torch.stack(seen)
+
+
+@pytest.mark.timeout(300)
+def test_every_way_a_step_is_signalled_gives_the_same_steps(monkeypatch):
+    # Shared-memory counters while both processes spin, pipe messages once one sleeps (a slow
+    # policy, or no spinning at all), pipe messages only (no x86 store order): the same episode.
+    from hifvla_ms.envs import workers
+
+    def episode(pause_s: float = 0.0) -> torch.Tensor:
+        env = make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=0, privileged=False)
+        try:
+            return _signalled_episode(env, pause_s=pause_s)
+        finally:
+            env.close()
+
+    reference = episode()
+    assert torch.equal(episode(pause_s=4 * workers.SPIN_S), reference)
+    monkeypatch.setattr(workers, "SPIN_S", 0.0)  # both processes sleep between messages
+    assert torch.equal(episode(), reference)
+    monkeypatch.setattr(workers, "_SHM_SIGNALS", False)
+    assert torch.equal(episode(), reference)
+
+
+@pytest.mark.timeout(120)
+def test_a_worker_killed_between_steps_is_a_clear_error():
+    from hifvla_ms.envs.workers import WorkerDiedError
+
+    env = make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=0, privileged=False)
+    try:
+        td = env.rand_step(env.reset())["next"]
+        worker = env.sim._procs[1]
+        worker.kill()
+        worker.join(timeout=10)
+        with pytest.raises(WorkerDiedError, match=r"env worker 1 .* died with exit code -9.*make_env"):
+            env.rand_step(td)
     finally:
         env.close()

@@ -14,15 +14,23 @@ instructions, and because partial resets with explicit seeds must reach only the
 Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
   - At start-up every worker resets once (seed 0) to learn its read-out layout (keys, per-env
     shapes, dtypes) and sends it with its metadata. The driver checks that all workers agree and
-    allocates ONE shared-memory block: per key an `[N, ...]` array (worker i owns row i), plus an
-    `[N, action_dim]` float32 action array. The layout is fixed from then on; a worker whose
-    read-out ever differs from it fails loudly instead of writing a wrong row.
+    allocates ONE shared-memory block: per key an `[N, ...]` array (worker i owns row i), an
+    `[N, action_dim]` float32 action array, and one cache line of step signals per env. The layout
+    is fixed from then on; a worker whose read-out ever differs from it fails loudly instead of
+    writing a wrong row.
   - A step is one request and one reply per worker: the driver writes all actions into the shared
-    action array and sends a tiny `"step"` message to every worker (all first, so they step
-    concurrently); each worker reads its action row, steps, writes its read-out into its rows and
-    replies `("ok", None)`. No observation is pickled.
+    action array and raises every worker's request counter (all first, so they step concurrently);
+    each worker reads its action row, steps, writes its read-out into its rows and raises its reply
+    counter. No observation is pickled. A process that is spinning (below) sees a counter change
+    within a microsecond; one that went to sleep on its pipe gets a tiny `"step"`/`"stepped"`
+    message as well (each side publishes whether it will look at the counters before it sleeps).
+    That is what gymnasium's pipes cost twice a step, ~35 us a message here, and the counters save
+    (4% of PushCube-v1 state throughput at N=2, `benchmarks/env_throughput.py`'s variant in
+    docs/dev-notes/2026-12-17/issue19-s7.md). Only on x86 (stores seen in program order); elsewhere
+    every step travels as messages.
   - A reset sends `("reset", seed)`; the reply carries the new episode's instruction.
-  - The pipes carry only these small control messages and error tracebacks.
+  - The pipes carry only these small control messages and error tracebacks; a dead worker shows
+    there as a closed pipe, which every wait polls.
   - When every pool process has a core of its own (workers + driver <= cores), a process waiting
     for its next message polls for up to `SPIN_S` before it blocks: on this project's 2-core VM a
     physics step right after the core slept ran 3.1-4.1 ms instead of 2.3 ms (a sleep of 0.5-1.5 ms
@@ -37,8 +45,8 @@ Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
 
 Invariants: the driver's returned tensors are copied out of shared memory (one copy of the rows'
 part of the block per step, whose views become the leaves: `_Snapshot`), so a step's tensors never
-change when the next step runs. Rows of workers that were not reset keep their last read-out (TorchRL merges a
-partial reset by its `"_reset"` mask).
+change when the next step runs. Rows of workers that were not reset keep their last read-out
+(TorchRL merges a partial reset by its `"_reset"` mask).
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import platform
 import time
 import traceback
 from multiprocessing import shared_memory
@@ -61,6 +70,16 @@ from hifvla_ms.envs.sim import STEP_ONLY_KEYS, ManiSkillSim, Readout, SimConfig
 _STEP_ONLY_DTYPES = {("reward",): "float32", ("terminated",): "bool", ("truncated",): "bool"}
 _ALIGN = 64  # bytes; every array starts on a cache line
 SPIN_S = 0.003  # seconds a pool process polls for its next message before it blocks (see `_spin`)
+# Step signals in shared memory, one cache line per env: the driver's request counter, the worker's
+# reply counter, and one flag per side saying "I will look at these counters before I sleep" (a
+# side whose flag is 0 gets a pipe message too). See `_next_command` and `CpuWorkerPool._wait_stepped`.
+_REQ, _REPLY, _WORKER_LOOKS, _DRIVER_LOOKS = 0, 1, 2, 3
+_CTL_WORDS = _ALIGN // 8
+# A counter written after the rows it announces is seen after them only where stores become visible
+# in program order (x86's TSO); elsewhere every step also travels as a pipe message, whose system
+# calls order the memory.
+_SHM_SIGNALS = platform.machine().lower() in ("x86_64", "amd64")  # read when a pool starts
+_MAX_SLEEP_S = 0.05  # the longest a sleeping pool process waits before it looks at the counters again
 
 Layout = list[tuple[tuple[str, ...], tuple[int, ...], str]]  # (key, per-env shape, numpy dtype str)
 
@@ -77,20 +96,26 @@ def _layout_of(readout: Readout) -> Layout:
     return layout
 
 
-def _views(buf, layout: Layout, n: int, action_dim: int) -> tuple[dict, np.ndarray]:
-    """numpy views `[n, *shape]` of every layout key and of the action array, inside `buf`."""
+def _block_layout(layout: Layout, action_dim: int) -> Layout:
+    """The read-out layout, then the action array, then the step signals (after the rows, so a
+    snapshot of the rows copies neither)."""
+    return [*layout, (("__action__",), (action_dim,), "float32"), (("__ctl__",), (_CTL_WORDS,), "int64")]
+
+
+def _views(buf, layout: Layout, n: int, action_dim: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """numpy views `[n, *shape]` of every layout key, of the action array and of the step signals, inside `buf`."""
     views, offset = {}, 0
-    for key, shape, dtype in [*layout, (("__action__",), (action_dim,), "float32")]:
+    for key, shape, dtype in _block_layout(layout, action_dim):
         dt = np.dtype(dtype)
         count = n * int(np.prod(shape, dtype=np.int64))
         views[key] = np.ndarray((n, *shape), dtype=dt, buffer=buf, offset=offset)
         offset += -(-count * dt.itemsize // _ALIGN) * _ALIGN
-    return views, views.pop(("__action__",))
+    return views, views.pop(("__action__",)), views.pop(("__ctl__",))
 
 
 def _layout_bytes(layout: Layout, n: int, action_dim: int) -> int:
     total = 0
-    for _, shape, dtype in [*layout, (None, (action_dim,), "float32")]:
+    for _, shape, dtype in _block_layout(layout, action_dim):
         count = n * int(np.prod(shape, dtype=np.int64))
         total += -(-count * np.dtype(dtype).itemsize // _ALIGN) * _ALIGN
     return max(total, 1)
@@ -101,9 +126,10 @@ class _Rows:
 
     def __init__(self, shm_name: str, layout: Layout, n: int, index: int, action_dim: int):
         self.shm = shared_memory.SharedMemory(name=shm_name)
-        views, actions = _views(self.shm.buf, layout, n, action_dim)
+        views, actions, ctl = _views(self.shm.buf, layout, n, action_dim)
         self.rows = {k: torch.from_numpy(v[index : index + 1]) for k, v in views.items()}
         self.action = torch.from_numpy(actions[index : index + 1])
+        self.ctl = ctl[index]  # this env's step signals (`_REQ`, `_REPLY`, ...)
         self.keys = set(self.rows)
 
     def write(self, readout: Readout, reset: bool) -> None:
@@ -123,7 +149,7 @@ class _Rows:
 
     def close(self) -> None:
         self.rows.clear()
-        self.action = None
+        self.action = self.ctl = None
         self.shm.close()
 
 
@@ -218,12 +244,47 @@ def _spin_budget(processes: int) -> float:
     return SPIN_S if processes <= _cores() else 0.0
 
 
-def _worker_main(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float = 0.0) -> None:
+def _next_command(conn: Connection, ctl: np.ndarray | None, last: int, spin_s: float) -> tuple:
+    """The worker's next command: `("step", None)` once the driver's request counter `ctl[_REQ]`
+    passes `last`, or the next pipe message (the only source when `ctl` is None).
+
+    Spins for up to `spin_s`, then sleeps on the pipe. While it spins or steps, its `_WORKER_LOOKS`
+    flag tells the driver that a step request needs no pipe message. Before sleeping it clears the
+    flag; a request the driver wrote in the same instant, without a message, is still seen: the
+    sleep is a `poll` with a timeout, after which the counter is read again.
+    """
+    if ctl is None:
+        _spin(conn, spin_s)
+        return conn.recv()
+    end = time.perf_counter() + spin_s
+    while True:
+        if ctl[_REQ] > last:
+            return "step", None
+        if conn.poll():
+            return conn.recv()
+        if time.perf_counter() >= end:
+            break
+        os.sched_yield()
+    ctl[_WORKER_LOOKS] = 0
+    sleep = 0.001
+    while True:
+        if ctl[_REQ] > last:
+            break
+        if conn.poll(sleep):
+            break
+        sleep = min(2 * sleep, _MAX_SLEEP_S)
+    ctl[_WORKER_LOOKS] = 1
+    return ("step", None) if ctl[_REQ] > last else conn.recv()
+
+
+def _worker_main(
+    conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float = 0.0, signals: bool = False
+) -> None:
     with torch.inference_mode():  # the whole life of the simulator (see the module docstring)
-        _serve(conn, cfg, render_threads, spin_s)
+        _serve(conn, cfg, render_threads, spin_s, signals)
 
 
-def _serve(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float) -> None:
+def _serve(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float, signals: bool) -> None:
     # One worker = one env; more than one torch thread per worker only oversubscribes the cores.
     torch.set_num_threads(1)
     # lavapipe (Mesa's CPU Vulkan driver, which renders when there is no GPU) starts one rasteriser
@@ -238,21 +299,30 @@ def _serve(conn: Connection, cfg: SimConfig, render_threads: int, spin_s: float)
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         return
+    last = 0  # the last step request served
     while True:
         try:
-            _spin(conn, spin_s)
-            cmd, arg = conn.recv()
+            ctl = rows.ctl if rows is not None and signals else None
+            cmd, arg = _next_command(conn, ctl, last, spin_s)
         except (EOFError, KeyboardInterrupt):
             break
         try:
-            if cmd == "step":
+            if cmd == "step":  # from the counter or a pipe message (read after a system call)
+                seq = int(rows.ctl[_REQ])
+                if seq <= last:  # the message of a request already served through the counter
+                    continue
                 rows.write(sim.step(rows.action.clone()), reset=False)  # the sim may keep the action
-                result = None
+                last = seq
+                rows.ctl[_REPLY] = seq  # after the rows: the driver reads them once it sees this
+                if not signals or rows.ctl[_DRIVER_LOOKS] == 0:
+                    conn.send(("stepped", seq))
+                continue
             elif cmd == "reset":  # the new episode's instruction travels in the reply
                 rows.write(sim.reset(np.asarray([arg], dtype=np.int64), None), reset=True)
                 result = sim.instructions[0]
             elif cmd == "attach":
                 rows = _Rows(*arg)
+                rows.ctl[_WORKER_LOOKS] = int(signals)
                 result = None
             elif cmd == "close":
                 sim.close()
@@ -300,12 +370,13 @@ class CpuWorkerPool:
         self._local_rows: _Rows | None = None
         worker_cfg = SimConfig(**{**cfg.__dict__, "num_envs": 1, "sim_backend": "physx_cpu"})
         self._first_remote = 1 if local else 0
+        self._signals = _SHM_SIGNALS  # step signals in shared memory, else pipe messages only
         self._spin_s = _spin_budget(num_envs - self._first_remote + 1)  # the workers and this process
         for i in range(self._first_remote, num_envs):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=_worker_main,
-                args=(child, worker_cfg, _render_threads(num_envs), self._spin_s),
+                args=(child, worker_cfg, _render_threads(num_envs), self._spin_s, self._signals),
                 daemon=True,
                 name=f"hifvla-env-{i}",
             )
@@ -314,6 +385,8 @@ class CpuWorkerPool:
             self._conns[i] = parent
             self._procs[i] = proc
         self.seeds = np.zeros(num_envs, dtype=np.int64)
+        self._seq = 0  # step requests so far (the `_REQ` counter)
+        self._acked = dict.fromkeys(self._conns, 0)  # the last step each worker replied by pipe
         self._instructions: list[str] = [""] * num_envs
         try:
             metas = []
@@ -356,7 +429,7 @@ class CpuWorkerPool:
                 )
         n, action_dim = self.num_envs, len(self.action_low)
         self._shm = shared_memory.SharedMemory(create=True, size=_layout_bytes(layout, n, action_dim))
-        views, actions = _views(self._shm.buf, layout, n, action_dim)
+        views, actions, self._ctl = _views(self._shm.buf, layout, n, action_dim)
         self._action = torch.from_numpy(actions)
         # The templates' leaves ARE the shared arrays; outputs are snapshots of them (see module docstring).
         leaves = {key if len(key) > 1 else key[0]: torch.from_numpy(v) for key, v in views.items()}
@@ -410,15 +483,20 @@ class CpuWorkerPool:
         # `copy_` casts any dtype and device; detached so the shared array never joins a graph.
         action = action.detach() if isinstance(action, torch.Tensor) else torch.as_tensor(action)
         self._action.copy_(action.reshape(self._action.shape))
+        self._seq += 1
         for i in self._conns:
-            self._send(i, "step", None)
+            ctl = self._ctl[i]
+            ctl[_DRIVER_LOOKS] = 1  # set before the request: the reply may come at once
+            ctl[_REQ] = self._seq
+            if not self._signals or ctl[_WORKER_LOOKS] == 0:  # the worker sleeps on its pipe
+                self._send(i, "step", self._seq)
         try:
             if self._local is not None:  # env 0 steps here while the workers step the others
                 rows = self._local_rows
                 self._local_call(lambda: rows.write(self._local.step(rows.action.clone()), reset=False))
         finally:
             for i in self._conns:
-                self._recv(i)
+                self._wait_stepped(i, self._seq)
         out = self._step_snapshot()
         out._set_str(
             "done",
@@ -451,7 +529,7 @@ class CpuWorkerPool:
             local, self._local = self._local, None
             self._local_call(local.close)
         if self._shm is not None:
-            self._step_snapshot = self._reset_snapshot = self._action = None  # drop views first
+            self._step_snapshot = self._reset_snapshot = self._action = self._ctl = None  # drop views first
             self._shm.close()
             self._shm.unlink()
             self._shm = None
@@ -472,16 +550,65 @@ class CpuWorkerPool:
 
     def _recv(self, i: int, timeout: float | None = 600.0):
         conn = self._conns[i]
+        while True:
+            try:
+                _spin(conn, self._spin_s)
+                if timeout is not None and not conn.poll(timeout):
+                    raise WorkerDiedError(f"env worker {i} did not answer within {timeout:.0f} s")
+                status, payload = conn.recv()
+            except (EOFError, ConnectionResetError, OSError) as exc:
+                raise self._died(i) from exc
+            if status == "error":
+                raise RuntimeError(f"env worker {i} ({self.cfg.task_id}) failed:\n{payload}")
+            if status != "stepped":
+                return payload
+            self._acked[i] = max(self._acked[i], payload)  # a step's reply that its counter gave first
+
+    def _wait_stepped(self, i: int, seq: int, timeout: float = 600.0) -> None:
+        """Wait until worker `i` has served step request `seq`, or raise its error.
+
+        Spins for up to `SPIN_S`, reading the worker's `_REPLY` counter and polling the pipe (errors
+        and a dead worker come there), then clears `_DRIVER_LOOKS` and sleeps on the pipe: a worker
+        that sees the flag cleared sends its reply as a message too. A reply written in the same
+        instant as the flag, without a message, is still seen: the sleep is a `poll` with a timeout.
+        Without shared-memory signals only the reply message counts.
+        """
+        conn, ctl, signals = self._conns[i], self._ctl[i], self._signals
+
+        def served() -> bool:
+            return self._acked[i] >= seq or (signals and ctl[_REPLY] >= seq)
+
         try:
-            _spin(conn, self._spin_s)
-            if timeout is not None and not conn.poll(timeout):
-                raise WorkerDiedError(f"env worker {i} did not answer within {timeout:.0f} s")
-            status, payload = conn.recv()
+            end = time.perf_counter() + self._spin_s
+            while not served():
+                if conn.poll():
+                    self._read_reply(i)
+                elif time.perf_counter() >= end:
+                    break
+                else:
+                    os.sched_yield()
+            else:
+                return
+            ctl[_DRIVER_LOOKS] = 0
+            give_up, sleep = time.perf_counter() + timeout, 0.001
+            while not served():
+                if conn.poll(sleep):
+                    self._read_reply(i)
+                elif time.perf_counter() > give_up:
+                    raise WorkerDiedError(f"env worker {i} did not answer within {timeout:.0f} s")
+                sleep = min(2 * sleep, _MAX_SLEEP_S)
         except (EOFError, ConnectionResetError, OSError) as exc:
             raise self._died(i) from exc
+
+    def _read_reply(self, i: int) -> None:
+        """Read one pipe message of worker `i` while it steps: a step reply (the counter says which
+        step it was) or its error."""
+        status, payload = self._conns[i].recv()
         if status == "error":
             raise RuntimeError(f"env worker {i} ({self.cfg.task_id}) failed:\n{payload}")
-        return payload
+        if status != "stepped":
+            raise RuntimeError(f"env worker {i} sent {status!r} during a step; the pool's protocol is broken")
+        self._acked[i] = max(self._acked[i], payload)
 
     def _died(self, i: int) -> WorkerDiedError:
         proc = self._procs[i]
