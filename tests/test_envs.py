@@ -200,6 +200,8 @@ def test_the_finite_check_sees_nan_and_inf_in_every_float_dtype(dtype):
 
     good = torch.linspace(-1, 1, 16, dtype=dtype).reshape(2, 8)
     assert _all_finite(good) and _all_finite(good.t()) and _all_finite(good.requires_grad_())
+    huge = torch.full((2, 8), torch.finfo(dtype).max, dtype=dtype)
+    assert _all_finite(huge)  # its sum overflows, yet every element is finite
     for bad in (float("nan"), float("inf"), -float("inf")):
         x = good.detach().clone()
         x[1, 3] = bad
@@ -223,17 +225,22 @@ def test_read_out_follows_what_the_policy_needs():
 
 def test_step_and_maybe_reset_moves_next_to_the_root_as_torchrl_does():
     # Our specialised step_mdp must give what TorchRL's generic one gives, through partial resets
-    # (max_episode_steps=3, envs one step apart), and a reset must never write into the step it follows.
+    # (max_episode_steps=3, envs one step apart), and a reset must never write into the step it
+    # follows: not the done-triggered ones, nor one a collector asks for (a "_reset" mask on an env
+    # that is not done). The instruction stack is shared between a step and the root after it, so
+    # the task must change its instruction between episodes for this to show anything.
     from torchrl.envs.utils import _StepMDP
 
-    env = make_env(TASK, num_envs=2, backend="cpu", obs="state", seed=3, max_episode_steps=3)
+    env = make_env(
+        "PressButtonsInOrder-v1", num_envs=2, backend="cpu", obs="state", seed=3, max_episode_steps=3
+    )
     try:
         generic = _StepMDP(env, exclude_action=False)
         gen = torch.Generator().manual_seed(0)
         td = env.step(env.reset().set("action", torch.zeros(2, env.action_spec.shape[-1])))["next"]
         td = env.reset(td.set("_reset", torch.tensor([[False], [True]])))  # env 1 restarts: one step apart
-        partial = 0
-        for _ in range(7):
+        partial = changed = 0
+        for k in range(9):
             td.set("action", torch.rand(2, env.action_spec.shape[-1], generator=gen) * 2 - 1)
             full = env.step(td)
             stored = full["next"].clone()
@@ -241,12 +248,17 @@ def test_step_and_maybe_reset_moves_next_to_the_root_as_torchrl_does():
             assert set(ours.keys(True, True)) == set(theirs.keys(True, True))
             assert (ours.exclude("instruction") == theirs.exclude("instruction")).all()
             assert ours["instruction"] == theirs["instruction"]
-            assert ours.get("instruction") is not full["next"].get("instruction")
+            assert ours.get("instruction") is full["next"].get("instruction")  # shared, as tensors are
             partial += int(full["next", "done"].sum()) == 1
+            before = list(ours["instruction"])
             td = env.maybe_reset(ours)
+            if k == 4:  # a reset nobody's done flag asked for, as a collector's max_frames_per_traj does
+                td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+            changed += sum(a != b for a, b in zip(before, td["instruction"], strict=True))
             assert (full["next"].exclude("instruction") == stored.exclude("instruction")).all()
             assert full["next", "instruction"] == stored["instruction"]
         assert partial >= 4  # the resets above were partial ones
+        assert changed >= 3  # and new episodes brought new instructions
         _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, env.action_spec.shape[-1])))
         assert "reward" not in td and td["observation"].shape[0] == 2
     finally:

@@ -14,6 +14,7 @@ so a collector that carries observations into the next reset cannot replay an ol
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -172,6 +173,23 @@ class ManiSkillEnv(EnvBase):
             self.__dict__["_fast_step_mdp"] = _FastStepMDP(self)
         return self.__dict__["_fast_step_mdp"]
 
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # TorchRL's, after a cheaper look at the done flags of a CPU env (numpy's `any` on the [N, 1]
+        # flags instead of torch's `any` and a read-back: ~10 us a step in the step loop).
+        done = tensordict._get_str("done", None) if type(tensordict) is TensorDict else None
+        if type(done) is torch.Tensor and done.device.type == "cpu" and not done.numpy().any():
+            return tensordict
+        return super().maybe_reset(tensordict)
+
+    def _reset_proc_data(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase):
+        # TorchRL merges a partial reset into `tensordict` in place, members of the instruction
+        # stack included; that stack may be shared with the step before it (`_FastStepMDP`), so
+        # the merge gets a copy of its own.
+        if tensordict is not None and isinstance(tensordict.get("instruction", None), NonTensorStack):
+            stack = _instruction_stack(tensordict.get("instruction").tolist(), self.device)
+            tensordict._set_str("instruction", stack, validated=True, inplace=False, non_blocking=False)
+        return super()._reset_proc_data(tensordict, tensordict_reset)
+
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict_out)
@@ -209,10 +227,12 @@ class _FastStepMDP:
     member by member, ~300 us of the ~750 us a CPU `step_and_maybe_reset` costs the driver at N=2
     (docs/dev-notes/2026-12-17/issue19-s6.md), serial with the workers. Our output is flat and
     known: the top-level observation entries (sub-tensordicts are shallow-copied, as TorchRL does)
-    and the done flags come from "next", the rest of the root stays, reward and "_reset" go. The
-    instruction stack is rebuilt from its strings, so a partial reset that merges into the new root
-    never writes into the stack of the step that was returned. Anything outside that shape (a root
-    sub-tensordict with keys "next" lacks, a lazy stack, a missing entry) goes to TorchRL's `_StepMDP`;
+    and the done flags come from "next", the rest of the root stays, reward and "_reset" go.
+    The instruction stack is shared with "next", as every tensor is, where TorchRL clones it (~25 us
+    a step in the step loop, docs/dev-notes/2026-12-17/issue19-s7.md): what writes into it in place
+    is a partial reset's merge, and `ManiSkillEnv._reset_proc_data` gives the merge a copy first, so
+    a reset never changes the step it follows. Anything outside that shape (a root sub-tensordict
+    with keys "next" lacks, a lazy stack, a missing entry) goes to TorchRL's `_StepMDP`;
     tests/test_envs.py checks that both give the same tensordict.
     """
 
@@ -236,9 +256,7 @@ class _FastStepMDP:
             value = nxt._get_str(key, None)
             if value is None:
                 return self.generic(tensordict)
-            if isinstance(value, NonTensorStack):
-                value = _instruction_stack(value.tolist(), self.device)
-            elif is_tensor_collection(value):
+            if is_tensor_collection(value) and not isinstance(value, NonTensorStack):  # the stack: shared
                 root = tensordict._get_str(key, None)
                 if type(value) is not TensorDict or (root is not None and not root.keys() <= value.keys()):
                     return self.generic(tensordict)
@@ -248,11 +266,13 @@ class _FastStepMDP:
 
 
 def _all_finite(x: torch.Tensor) -> bool:
-    """Whether every element of `x` is finite (no NaN, no inf)."""
-    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
-        # numpy checks a few floats in ~4 us against ~10 us for torch's isfinite + all + bool
-        return bool(np.isfinite(x.detach().numpy()).all())
-    return bool(torch.isfinite(x).all())
+    """Whether every element of `x` is finite (no NaN, no inf).
+
+    One reduction and one read-back (~2.6 us on a CPU action, against ~10 us for isfinite + all):
+    a NaN or inf always makes the sum non-finite; a sum of finite values can overflow too, so only a
+    non-finite sum is checked element by element.
+    """
+    return math.isfinite(float(x.detach().sum())) or bool(torch.isfinite(x).all())
 
 
 def _top(key: str | tuple[str, ...]) -> str:
