@@ -208,6 +208,30 @@ def test_the_finite_check_sees_nan_and_inf_in_every_float_dtype(dtype):
         assert not _all_finite(x) and not _all_finite(x[:, 2:].t())
 
 
+def test_instruction_stacks_are_what_the_public_constructor_builds(monkeypatch):
+    import sys
+
+    from tensordict import NonTensorData
+
+    from hifvla_ms.envs import batched
+
+    dev = torch.device("cpu")
+    ours = batched._instruction_stack(["press red", "press blue"], dev)
+    public = [NonTensorData(data=s, batch_size=[], device=dev) for s in ["press red", "press blue"]]
+    assert ours.tolist() == ["press red", "press blue"] and ours.device == dev and ours.batch_size == (2,)
+    for member, want in zip(ours.tensordicts, public, strict=True):
+        assert type(member) is type(want) and member.device == dev and member.batch_size == want.batch_size
+    # A tensordict whose private builder is gone, or builds something else, gets the public constructor.
+    tc = sys.modules["tensordict.tensorclass"]  # the module (`tensordict.tensorclass` is also the decorator)
+    assert batched._pick_member_builder() is tc._flat_ntd  # this tensordict's builder passes the probe
+    monkeypatch.delattr(tc, "_flat_ntd", raising=False)
+    assert batched._pick_member_builder() is batched._public_member
+    monkeypatch.setattr(
+        tc, "_flat_ntd", lambda value, device: NonTensorData(data=value.upper(), device=device), raising=False
+    )
+    assert batched._pick_member_builder() is batched._public_member
+
+
 def test_read_out_follows_what_the_policy_needs():
     task = "PressButtonsInOrder-v1"  # one of ours: it has privileged state
     lean = make_env(task, num_envs=2, backend="cpu", obs="state", privileged=False, info_keys=["success"])

@@ -282,7 +282,40 @@ def _top(key: str | tuple[str, ...]) -> str:
 def _instruction_stack(instructions: list[str], device: torch.device) -> NonTensorStack:
     # Members made on the env's device: a stack of device-less strings would be copied member by
     # member by `set` (~120 us a step against ~25 us here).
-    return NonTensorStack(*[NonTensorData(data=s, batch_size=[], device=device) for s in instructions])
+    return NonTensorStack(*[_member(s, device) for s in instructions])
+
+
+def _public_member(value: str, device: torch.device) -> NonTensorData:
+    return NonTensorData(data=value, batch_size=[], device=device)
+
+
+def _pick_member_builder() -> Callable[[str, torch.device], NonTensorData]:
+    """`NonTensorData(data=s, batch_size=[], device=d)`, built the fastest way that gives the same object.
+
+    A stack is built for every step (twice for a step that ends in a reset), and the public
+    constructor goes through tensorclass's generic `__init__`: tensordict's own direct builder
+    (`_flat_ntd`, what `NonTensorStack` uses for plain values) halves the cost, +1.8% PushCube-v1
+    state throughput at N=2 (docs/dev-notes/2026-12-17/issue19-s7.md). It is private, so it is used
+    only if this tensordict has it and it builds what the public constructor builds.
+    """
+    try:
+        from tensordict.tensorclass import _flat_ntd
+
+        device = torch.device("cpu")
+        fast, public = _flat_ntd("probe", device), _public_member("probe", device)
+        same = (
+            type(fast) is type(public)
+            and fast.data == public.data
+            and fast.device == public.device
+            and fast.batch_size == public.batch_size
+            and NonTensorStack(fast, fast.clone()).tolist() == ["probe", "probe"]
+        )
+    except Exception:  # absent, renamed or changed: the public constructor it is
+        return _public_member
+    return _flat_ntd if same else _public_member
+
+
+_member = _pick_member_builder()
 
 
 def resolve_backend(backend: str) -> str:
