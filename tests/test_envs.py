@@ -223,7 +223,8 @@ def test_instruction_stacks_are_what_the_public_constructor_builds(monkeypatch):
         assert type(member) is type(want) and member.device == dev and member.batch_size == want.batch_size
     # A tensordict whose private builder is gone, or builds something else, gets the public constructor.
     tc = sys.modules["tensordict.tensorclass"]  # the module (`tensordict.tensorclass` is also the decorator)
-    assert batched._pick_member_builder() is tc._flat_ntd  # this tensordict's builder passes the probe
+    if hasattr(tc, "_flat_ntd"):  # this tensordict has the builder: it must pass the probe
+        assert batched._pick_member_builder() is tc._flat_ntd
     monkeypatch.delattr(tc, "_flat_ntd", raising=False)
     assert batched._pick_member_builder() is batched._public_member
     monkeypatch.setattr(
