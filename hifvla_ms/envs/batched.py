@@ -206,9 +206,10 @@ class ManiSkillEnv(EnvBase):
         return self._with_instructions(td)
 
     def _with_instructions(self, td: TensorDictBase) -> TensorDictBase:
-        # A fresh stack per step (TorchRL's partial-reset merge writes into it in place). Set
-        # unvalidated: it is built with the env's batch size and device, and `set`'s checks cost
-        # ~15 us a step inside the step loop.
+        # A fresh stack per step: tensordict writes a stack's members in place (`td[0] = ...`,
+        # `update_`, TorchRL's partial-reset merge), so no two steps may share one; a step shares
+        # its stack only with the root after it (`_FastStepMDP`). Set unvalidated: it is built with
+        # the env's batch size and device, and `set`'s checks cost ~15 us a step in the step loop.
         stack = _instruction_stack(self._instructions, self.device)
         td._set_str("instruction", stack, validated=True, inplace=False, non_blocking=False)
         return td
