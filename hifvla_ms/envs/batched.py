@@ -185,9 +185,9 @@ class ManiSkillEnv(EnvBase):
         # TorchRL merges a partial reset into `tensordict` in place, members of the instruction
         # stack included; that stack may be shared with the step before it (`_FastStepMDP`), so
         # the merge gets a copy of its own.
-        if tensordict is not None and isinstance(tensordict.get("instruction", None), NonTensorStack):
-            stack = _instruction_stack(tensordict.get("instruction").tolist(), self.device)
-            tensordict._set_str("instruction", stack, validated=True, inplace=False, non_blocking=False)
+        shared = tensordict.get("instruction", None) if tensordict is not None else None
+        if isinstance(shared, NonTensorStack):
+            self._put_instructions(tensordict, shared.tolist())
         return super()._reset_proc_data(tensordict, tensordict_reset)
 
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
@@ -210,7 +210,10 @@ class ManiSkillEnv(EnvBase):
         # `update_`, TorchRL's partial-reset merge), so no two steps may share one; a step shares
         # its stack only with the root after it (`_FastStepMDP`). Set unvalidated: it is built with
         # the env's batch size and device, and `set`'s checks cost ~15 us a step in the step loop.
-        stack = _instruction_stack(self._instructions, self.device)
+        return self._put_instructions(td, self._instructions)
+
+    def _put_instructions(self, td: TensorDictBase, instructions: list[str]) -> TensorDictBase:
+        stack = _instruction_stack(instructions, self.device)
         td._set_str("instruction", stack, validated=True, inplace=False, non_blocking=False)
         return td
 

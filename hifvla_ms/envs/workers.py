@@ -25,9 +25,8 @@ Data path (the same idea as gymnasium's `AsyncVectorEnv(shared_memory=True)`):
     within a microsecond; one that went to sleep on its pipe gets a tiny `"step"`/`"stepped"`
     message as well (each side publishes whether it will look at the counters before it sleeps).
     That is what gymnasium's pipes cost twice a step, ~35 us a message here, and the counters save
-    (4% of PushCube-v1 state throughput at N=2, `benchmarks/env_throughput.py`'s variant in
-    docs/dev-notes/2026-12-17/issue19-s7.md). Only on x86 (stores seen in program order); elsewhere
-    every step travels as messages.
+    (4% of PushCube-v1 state throughput at N=2: `benchmarks/step_signals.py`). Only on x86
+    (stores seen in program order); elsewhere every step travels as messages.
   - A reset sends `("reset", seed)`; the reply carries the new episode's instruction.
   - The pipes carry only these small control messages and error tracebacks; a dead worker shows
     there as a closed pipe, which every wait polls.
