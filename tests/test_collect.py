@@ -196,3 +196,17 @@ def test_episodes_dropped_at_the_quota_stay_collectable(tmp_path):
     doc = json.loads((tmp_path / f"{task}.json").read_text())
     seeds = sorted(e["episode_seed"] for e in doc["episodes"])
     assert seeds == [0, rows[1][0]], (seeds, rows)
+
+
+def test_collection_env_reads_out_only_the_info_its_records_use():
+    # The expert reads elapsed_steps and the episode records the task's flags; PressButtonsInOrder-v1
+    # also reports buttons_pressed and num_subgoals_done, which the collector does not read.
+    from hifvla_ms.collection.pipeline import open_task_env
+
+    cfg = CollectConfig(tasks=["PressButtonsInOrder-v1"], obs="state", motion="none", **SMALL)
+    env = open_task_env(cfg, "PressButtonsInOrder-v1")
+    try:
+        info = env.rand_step(env.reset())["next", "info"]
+        assert set(info.keys()) == {"elapsed_steps", "success", "fail", "subgoals", "fail_reason"}
+    finally:
+        env.close()

@@ -244,6 +244,24 @@ def test_read_out_follows_what_the_policy_needs():
         assert td["observation"].dtype == torch.float32 and td["episode_seed"].tolist() == [0, 1]
     finally:
         lean.close()
+    # Optional keys are kept where the task reports them: PushCube-v1 has no subgoals.
+    for name, expected in (
+        ("PushCube-v1", {"elapsed_steps", "success"}),
+        ("PressButtonsInOrder-v1", {"elapsed_steps", "success", "subgoals"}),
+    ):
+        env = make_env(
+            name,
+            num_envs=1,
+            backend="cpu",
+            obs="state",
+            info_keys=["elapsed_steps"],
+            optional_info_keys=["success", "subgoals"],
+        )
+        try:
+            assert set(env.rand_step(env.reset())["next", "info"].keys()) == expected
+            assert set(env.observation_spec["info"].keys()) == expected
+        finally:
+            env.close()
     with pytest.raises(RuntimeError, match=r"info_keys \['sucess'\] are not in"):
         make_env(task, num_envs=1, backend="cpu", obs="state", info_keys=["sucess"])
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 import subprocess
@@ -285,3 +286,39 @@ def test_record_writes_rollouts_with_predicted_foresight(tiny_checkpoint, tmp_pa
     assert (ran["backend"], ran["obs"], ran["image_size"], ran["horizon"]) == ("cpu", "rgb", 64, 12)
     assert ran["cameras"] == ["base"]
     assert (tmp_path / "rec" / "videos" / f"{BUTTONS}.mp4").stat().st_size > 1000
+
+
+class _SeesInfo(ExpertPolicy):
+    """The expert, noting which `info/...` keys its observations carry."""
+
+    seen: set[str] = set()
+
+    def predict_chunk(self, td, env_idx):
+        type(self).seen = set(td.get("info").keys())
+        return super().predict_chunk(td, env_idx)
+
+
+class _SeesAllInfo(_SeesInfo):
+    requirements = dataclasses.replace(ExpertPolicy.requirements, info_keys=None)
+
+
+def test_env_reads_out_the_info_the_policy_and_the_bookkeeping_use():
+    # The expert reads elapsed_steps; the runner's flags and the episode records read the rest.
+    # PressButtonsInOrder-v1 also reports buttons_pressed, which nobody reads here.
+    run = run_task(
+        BUTTONS, [(0, 10000)], lambda n: _SeesInfo(BUTTONS, n), num_envs=1, backend="cpu", record=True
+    )
+    assert _SeesInfo.seen == {
+        "elapsed_steps",
+        "success",
+        "fail",
+        "fail_reason",
+        "num_subgoals_done",
+        "subgoals",
+    }
+    result, record = run.results[0], run.records[0]
+    assert result.reason == "success" and result.num_subgoals == 3 and -1 not in result.subgoal_steps
+    assert record.subgoals is not None and record.subgoals[-1].all() and record.success[-1]
+    # A policy that declares no info keys (a remote one is sent the whole observation) gets them all.
+    run_task(BUTTONS, [(0, 10000)], lambda n: _SeesAllInfo(BUTTONS, n), num_envs=1, backend="cpu")
+    assert "buttons_pressed" in _SeesAllInfo.seen

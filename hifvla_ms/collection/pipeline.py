@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
+from hifvla_ms.data.episode import EPISODE_INFO_KEYS, EpisodeBuilder, EpisodeRecord
 from hifvla_ms.data.motion import MOTION_METHODS, attach_motion
 from hifvla_ms.data.ray_collect import RayShardsFailed
 from hifvla_ms.data.writer import DatasetWriter
@@ -125,14 +125,19 @@ class SeedSchedule:
         return np.asarray(out, dtype=np.int64)
 
 
-def _make_policy(cfg: CollectConfig, task_id: str, num_envs: int, device: torch.device):
+def _policy_class(cfg: CollectConfig) -> type:
     from hifvla_ms.policies import ExpertPolicy, RandomPolicy
 
+    return ExpertPolicy if cfg.policy == "expert" else RandomPolicy
+
+
+def _make_policy(cfg: CollectConfig, task_id: str, num_envs: int, device: torch.device):
+    policy_class = _policy_class(cfg)
     if cfg.policy == "expert":
-        return ExpertPolicy(
+        return policy_class(
             task_id, num_envs=num_envs, noise_std=cfg.expert_noise, seed=cfg.seed, device=device
         )
-    return RandomPolicy(num_envs=num_envs, seed=cfg.seed)
+    return policy_class(num_envs=num_envs, seed=cfg.seed)
 
 
 def env_info(
@@ -172,6 +177,9 @@ def open_task_env(cfg: CollectConfig, task_key: str, schedule: SeedSchedule | No
         control_mode=CONTROL_MODE,
         seed=cfg.seed,
         record_env_states=True,
+        # of `info`, what the policy and the episode records read
+        info_keys=_policy_class(cfg).requirements.env_info_keys(),
+        optional_info_keys=EPISODE_INFO_KEYS,
         exact_reset=cfg.exact_reset,
         **task_kwargs,
     )

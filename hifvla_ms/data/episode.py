@@ -11,6 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from tensordict import TensorDictBase
 
+# The `info/...` keys `EpisodeBuilder.add` reads, where the task reports them (an env made with
+# `info_keys` must keep these as `optional_info_keys`).
+EPISODE_INFO_KEYS = ("success", "fail", "subgoals", "fail_reason")
+
 STEP_FLAGS = ("terminated", "truncated")
 
 

@@ -351,6 +351,7 @@ def make_env(
     record_env_states: bool = False,
     privileged: bool = True,
     info_keys: tuple[str, ...] | list[str] | None = None,
+    optional_info_keys: tuple[str, ...] | list[str] = (),
     exact_reset: bool = False,
     **env_kwargs: Any,
 ) -> ManiSkillEnv:
@@ -359,8 +360,9 @@ def make_env(
     `record_env_states=True` adds the simulator state (`get_state_dict()`) under `env_states/...` at
     every step, for datasets that replay exactly. Extra keyword arguments go to the ManiSkill task
     (e.g. `cue="none"` for PressButtonsInOrder-v1). `privileged=False` leaves out `privileged/...`
-    (only scripted experts read it) and `info_keys` keeps only those `info/...` keys (None: all):
-    both make a step cheaper on the CPU workers. `exact_reset=True` (CPU backend) makes a seed's
+    (only scripted experts read it) and `info_keys` keeps only those `info/...` keys (None: all),
+    each of which the task must report, plus those of `optional_info_keys` it reports: both make a
+    step cheaper on the CPU workers. `exact_reset=True` (CPU backend) makes a seed's
     episode identical whatever the worker ran before, at a cost per reset
     (`hifvla_ms.envs.sim.EXACT_RESET` says why it is needed; `benchmarks/exact_reset.py` measures it).
     """
@@ -391,6 +393,7 @@ def make_env(
         record_env_states=record_env_states,
         privileged=privileged,
         info_keys=None if info_keys is None else tuple(info_keys),
+        optional_info_keys=tuple(optional_info_keys),
         exact_reset=exact_reset,
         env_kwargs=dict(env_kwargs),
     )

@@ -8,7 +8,7 @@ Read-out keys (tuples are nested TensorDict keys; leading dim is the sub-env):
   ("observation",)          float32 [N, D]   proprioception + task extras (obs="rgb") or full state (obs="state")
   ("rgb", <camera>)         uint8 [N, H, W, 3] one per requested camera (obs="rgb" only)
   ("info", <key>)           per-env task info from `evaluate()` (success, fail, subgoals, ...)
-  ("info", <key>) only the `info_keys` asked for (None: all)
+  ("info", <key>) only the `info_keys` asked for (None: all), plus the `optional_info_keys` the task has
   ("privileged", <key>)     privileged task state for scripted experts (tasks that define it; only with privileged=True)
   ("agent", <k>), ("extra", <k>...)  ManiSkill's structured proprioception (obs="rgb"), kept for datasets
   ("env_states", ...)       `get_state_dict()` leaves (only with `record_env_states=True`)
@@ -46,9 +46,12 @@ class SimConfig:
     record_env_states: bool = False
     # What is read out per step (the simulator computes it either way; skipping saves the copy and,
     # for `privileged`, the extra `privileged_state()` call): experts need privileged state, other
-    # policies do not; `info_keys=None` reads every per-env info key.
+    # policies do not; `info_keys=None` reads every per-env info key. With `info_keys` given, each
+    # must be in the task's info (a typo is an error), and `optional_info_keys` are kept where the
+    # task has them: the runner's and the collector's bookkeeping flags, which not every task reports.
     privileged: bool = True
     info_keys: tuple[str, ...] | None = None
+    optional_info_keys: tuple[str, ...] = ()
     # Exact per-seed reproducibility (see `EXACT_RESET`): PhysX enhanced determinism, and the scene
     # rebuilt at every reset so no solver/contact state of an earlier episode survives.
     exact_reset: bool = False
@@ -220,11 +223,13 @@ class ManiSkillSim:
                 # the next render ("make a copy if needed"), and `.to(same device)` does not copy.
                 out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev, copy=True)
         wanted = self.cfg.info_keys
-        if wanted is not None and not info.keys() >= set(wanted):
-            raise ValueError(
-                f"info_keys {sorted(set(wanted) - info.keys())} are not in {self.cfg.task_id}'s info "
-                f"(it has {sorted(info)}); pass a subset of those, or info_keys=None for all"
-            )
+        if wanted is not None:
+            if not info.keys() >= set(wanted):
+                raise ValueError(
+                    f"info_keys {sorted(set(wanted) - info.keys())} are not in {self.cfg.task_id}'s info "
+                    f"(it has {sorted(info)}); pass a subset of those, or info_keys=None for all"
+                )
+            wanted = {*wanted, *self.cfg.optional_info_keys}
         for key, value in info.items():
             if wanted is not None and key not in wanted:
                 continue

@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from hifvla_ms.data.episode import EpisodeBuilder, EpisodeRecord
+from hifvla_ms.data.episode import EPISODE_INFO_KEYS, EpisodeBuilder, EpisodeRecord
 from hifvla_ms.evaluation.foresight import ForesightScorer
 from hifvla_ms.policies.base import BatchedPolicy
 from hifvla_ms.policies.history import HistorySupplier
@@ -141,6 +141,8 @@ def run_task(
         seed=0,
         record_env_states=record,
         privileged=req.privileged,  # only scripted experts read it: skip the read-out for the rest
+        info_keys=req.env_info_keys(),  # and of `info` what the policy reads, plus the bookkeeping's
+        optional_info_keys=(*_FLAG_KEYS, *EPISODE_INFO_KEYS),
         max_episode_steps=max_episode_steps,
         exact_reset=exact_reset,
         **(env_kwargs or {}),

@@ -35,10 +35,20 @@ class PolicyRequirements:
     history_stride: int = 1  # S: the window's grids/frames are S steps apart (motion/history.py)
     chunk: int = 1
     privileged: bool = False  # scripted experts read privileged task state
+    # The `info/...` keys the policy reads (None: every key, e.g. a remote policy that is sent the
+    # whole observation); the runner adds its own bookkeeping keys and the env reads out no others.
+    info_keys: tuple[str, ...] | None = None
     motion_source: str = "mpeg4"  # how history="motion" is computed: mpeg4 | h264 | blockmatch
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def env_info_keys(self) -> tuple[str, ...] | None:
+        """`make_env`'s `info_keys` for this policy: its own and `elapsed_steps`, which `episode_starts`
+        reads (None: every key)."""
+        if self.info_keys is None:
+            return None
+        return tuple(dict.fromkeys(("elapsed_steps", *self.info_keys)))
 
 
 def episode_starts(td: TensorDictBase) -> torch.Tensor:

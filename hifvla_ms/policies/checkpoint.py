@@ -221,6 +221,7 @@ def requirements_of(config: HifConfig) -> PolicyRequirements:
         history_stride=config.history_stride,
         chunk=config.chunk,
         motion_source=config.motion_source,
+        info_keys=("elapsed_steps",),  # episode starts; the model reads no other info
     )
 
 

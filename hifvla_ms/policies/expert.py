@@ -16,7 +16,7 @@ class ExpertPolicy(BatchedPolicy):
     "expert-memoryless"; see `ScriptedExpert.memoryless_view`).
     """
 
-    requirements = PolicyRequirements(obs="state", chunk=1, privileged=True)
+    requirements = PolicyRequirements(obs="state", chunk=1, privileged=True, info_keys=("elapsed_steps",))
 
     def __init__(
         self,

@@ -11,7 +11,7 @@ from hifvla_ms.policies.base import BatchedPolicy, PolicyRequirements
 class RandomPolicy(BatchedPolicy):
     """Actions uniform in [-1, 1]^A from a seeded generator."""
 
-    requirements = PolicyRequirements(obs="state", chunk=1)
+    requirements = PolicyRequirements(obs="state", chunk=1, info_keys=("elapsed_steps",))
     policy_id = "random"
 
     def __init__(self, num_envs: int, action_dim: int = 7, seed: int = 0):
