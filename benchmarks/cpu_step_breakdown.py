@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 
-def _timed(obj, name: str, label: str, totals: dict) -> None:
-    inner = getattr(obj, name)
+def _timer(inner, label: str, totals: dict):
+    """`inner`, adding the seconds of each call to `totals[label]`."""
 
     def timed(*args, **kwargs):
         t0 = time.perf_counter()
@@ -37,7 +37,11 @@ def _timed(obj, name: str, label: str, totals: dict) -> None:
         finally:
             totals[label] += time.perf_counter() - t0
 
-    setattr(obj, name, timed)
+    return timed
+
+
+def _timed(obj, name: str, label: str, totals: dict) -> None:
+    setattr(obj, name, _timer(getattr(obj, name), label, totals))
 
 
 def state_breakdown(task: str, steps: int) -> None:
@@ -65,11 +69,8 @@ def state_breakdown(task: str, steps: int) -> None:
         _timed(env, "_with_instructions", "instruction stack", totals)
         _timed(env, "_step", "env._step", totals)
         _timed(env, "maybe_reset", "maybe_reset (resets included)", totals)
-        holder = type(
-            "StepMDP", (), {"call": _FastStepMDP(env)}
-        )()  # an instance's __call__ is looked up on its type
-        _timed(holder, "call", "step_mdp", totals)
-        env.__dict__["_fast_step_mdp"] = holder.call
+        # the env reads its step_mdp from here (`ManiSkillEnv._step_mdp`)
+        env.__dict__["_fast_step_mdp"] = _timer(_FastStepMDP(env), "step_mdp", totals)
         rng = np.random.default_rng(0)
         actions = torch.from_numpy(
             rng.uniform(-1, 1, size=(steps, 1, env.action_spec.shape[-1])).astype(np.float32)
@@ -112,11 +113,12 @@ def frame_cost(task: str, sizes: list[int], frames: int = 20) -> None:
         try:
             td = env.reset()
             camera = next(iter(env.sim._local.base._sensors.values()))
-            actions = torch.zeros(frames + 3, 1, env.action_spec.shape[-1])
-            for i, a in enumerate(actions):  # a whole step, one frame in it
-                if i == 3:
-                    t0 = time.perf_counter()
-                _, td = env.step_and_maybe_reset(td.set("action", a))
+            action = torch.zeros(1, env.action_spec.shape[-1])
+            for _ in range(3):  # warm-up
+                _, td = env.step_and_maybe_reset(td.set("action", action))
+            t0 = time.perf_counter()
+            for _ in range(frames):  # whole steps, one frame in each
+                _, td = env.step_and_maybe_reset(td.set("action", action))
             step = (time.perf_counter() - t0) / frames
 
             def frame(camera=camera):

@@ -162,6 +162,9 @@ class ManiSkillSim:
         self.cameras = resolve_cameras(self.env, cfg.cameras) if cfg.obs == "rgb" else {}
         self.seeds = np.zeros(self.num_envs, dtype=np.int64)
         self._last: Readout | None = None  # the latest read-out, for resets that reset nothing
+        # The info keys that must be reported and those kept (None: all), built once for every read-out.
+        self._info_required = None if cfg.info_keys is None else set(cfg.info_keys)
+        self._info_kept = None if cfg.info_keys is None else {*cfg.info_keys, *cfg.optional_info_keys}
         space = self.base.single_action_space
         self.action_low = np.asarray(space.low, dtype=np.float32)
         self.action_high = np.asarray(space.high, dtype=np.float32)
@@ -222,16 +225,14 @@ class ManiSkillSim:
                 # On physx_cuda the camera output is a view of SAPIEN's picture buffer, overwritten by
                 # the next render ("make a copy if needed"), and `.to(same device)` does not copy.
                 out[("rgb", name)] = obs["sensor_data"][sensor]["rgb"].to(dev, copy=True)
-        wanted = self.cfg.info_keys
-        if wanted is not None:
-            if not info.keys() >= set(wanted):
-                raise ValueError(
-                    f"info_keys {sorted(set(wanted) - info.keys())} are not in {self.cfg.task_id}'s info "
-                    f"(it has {sorted(info)}); pass a subset of those, or info_keys=None for all"
-                )
-            wanted = {*wanted, *self.cfg.optional_info_keys}
+        required, kept = self._info_required, self._info_kept
+        if required is not None and not info.keys() >= required:
+            raise ValueError(
+                f"info_keys {sorted(required - info.keys())} are not in {self.cfg.task_id}'s info "
+                f"(it has {sorted(info)}); pass a subset of those, or info_keys=None for all"
+            )
         for key, value in info.items():
-            if wanted is not None and key not in wanted:
+            if kept is not None and key not in kept:
                 continue
             if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == n:
                 out[("info", key)] = value.to(dev)
